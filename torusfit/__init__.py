@@ -1,0 +1,6 @@
+"""torusfit: exact, differentiable ray-torus intersection and torus fitting in JAX."""
+
+from ._intersect import Hit as Hit, intersect as intersect
+from ._torus import Torus as Torus
+
+__version__ = "0.1.0"
