@@ -1,0 +1,345 @@
+"""Exact first ray-torus hits, their normals and implicit derivatives.
+
+After P. Kahler, "Efficient Ray-Torus Intersection for Ray Tracing" (2002):
+cylindrical coordinates about the axis, a bounding cylinder and slab that
+reject most rays and bound the search interval, the quartic in the ray
+parameter (with the elliptical-section variant) and closed-form normals.
+
+How the first root is found, and why this way:
+
+1. The ray is re-expressed in a local frame: origin moved to the ray's closest
+   approach to the centre (formed from ``o - C`` first), unit direction, and
+   lengths scaled so ``R = 1`` (as BRL-CAD's ``tor.c`` does). Far origins and
+   unnormalised directions then cost nothing in accuracy.
+2. The bounding cylinder ``rho <= R + r1`` and slab ``|y| <= r2`` give an
+   interval ``[lo, hi]`` that holds every root.
+3. The squared quartic ``F = g * g_plus`` (with ``g = (rho-R)^2 + k y^2 - r1^2``
+   and ``g_plus = (rho+R)^2 + k y^2 - r1^2``) is used only for its critical
+   points: the roots of ``F''`` (closed form) and ``F'`` (bracketed Newton) cut
+   ``[lo, hi]`` into pieces on which ``F`` is monotone, so each holds at most
+   one root of ``g``.
+4. Which pieces hold a root is decided from the sign of the *un-squared*
+   distance-like function ``h = sqrt((rho-R)^2 + k y^2) - r1`` evaluated
+   directly at the piece ends. Its rounding error is a few ulps of the torus
+   size, whereas the expanded quartic loses a factor ``R / r1`` (thin tori) to
+   cancellation. Ghost roots of the squared form (``g_plus = 0``, on the inner
+   sheet of spindle tori) never change the sign of ``h``, so spindle and horn
+   tori are intersected exactly.
+5. The first root is polished by bracketed Newton on ``h``.
+
+Derivatives come from the implicit function theorem in a ``custom_jvp``:
+``dt = -dG/dtheta / dG/dt`` with ``G`` the implicit function in world
+coordinates, so ``jvp``, ``jacfwd`` and ``grad`` all work and misses get zero
+tangents.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float
+
+from ._quartic import bracketed_newton, quartic_breakpoints
+from ._torus import Torus
+
+
+class Hit(eqx.Module):
+    """The first hit of each ray.
+
+    Fields (``*batch`` is the broadcast of the rays' and the torus's batch shapes):
+        t: ``*batch``, the ray parameter of the hit (``P = o + t d``, in units
+            of the direction's length); ``inf`` on a miss.
+        hit: ``*batch`` bool.
+        point: ``*batch 3``, ``o + t d``; zeros on a miss.
+        normal: ``*batch 3``, the unit outward surface normal; zeros on a miss.
+    """
+
+    t: Float[Array, "*batch"]
+    hit: Bool[Array, "*batch"]
+    point: Float[Array, "*batch 3"]
+    normal: Float[Array, "*batch 3"]
+
+
+def _unstack(x):
+    return x[..., 0], x[..., 1], x[..., 2]
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _axpy(s, x, y):
+    """``s * x + y`` on 3-tuples of component arrays."""
+    return tuple(s * xi + yi for xi, yi in zip(x, y))
+
+
+def _iterations(dtype) -> tuple[int, int]:
+    """(critical-point iterations, root-polish iterations) for a dtype."""
+    return (6, 7) if jnp.finfo(dtype).bits <= 32 else (8, 10)
+
+
+def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
+    """The primal kernel: ``t`` of the first hit, ``inf`` where there is none."""
+    dtype = o.dtype
+    eps = jnp.finfo(dtype).eps
+    n_crit, n_root = _iterations(dtype)
+    inf = jnp.asarray(jnp.inf, dtype)
+
+    C, A, o, d = map(_unstack, (C, A, o, d))
+    an = jnp.sqrt(_dot(A, A))
+    A = tuple(ai / an for ai in A)
+
+    Q = tuple(oi - ci for oi, ci in zip(o, C))
+    dd = _dot(d, d)
+    dn = jnp.sqrt(dd)
+    finite = jnp.isfinite(dd) & jnp.isfinite(_dot(Q, Q))
+    valid = finite & (dn > 0)
+    dn_safe = jnp.where(valid, dn, 1)
+    e = tuple(di / dn_safe for di in d)
+
+    # Local frame: origin at the closest approach to the centre, lengths / R.
+    l0 = -_dot(Q, e)
+    inv_R = 1 / R
+    X0 = tuple((qi + l0 * ei) * inv_R for qi, ei in zip(Q, e))
+    u = _dot(A, X0)
+    v = _dot(A, e)
+    X0p = _axpy(-u, A, X0)  # components perpendicular to the axis
+    ep = _axpy(-v, A, e)
+    a = _dot(ep, ep)
+    b = 2 * _dot(X0p, ep)
+    c = _dot(X0p, X0p)
+    k = (r1 / r2) ** 2
+    rr = r1 * inv_R
+    hh = r2 * inv_R
+
+    # Bounding cylinder rho <= 1 + rr and slab |y| <= hh, widened by a few
+    # ulps so that rounding never cuts off a root at their boundary.
+    rb = (1 + rr) * (1 + 16 * eps)
+    cp = c - rb * rb
+    disc = b * b - 4 * a * cp
+    sq = jnp.sqrt(jnp.maximum(disc, 0))
+    qq = -0.5 * (b + jnp.where(b >= 0, sq, -sq))
+    pos_a = a > 0
+    ra = qq / jnp.where(pos_a, a, 1)
+    rb_ = cp / jnp.where(qq != 0, qq, 1)
+    cyl_lo = jnp.where(pos_a, jnp.minimum(ra, rb_), -inf)
+    cyl_hi = jnp.where(pos_a, jnp.maximum(ra, rb_), inf)
+    cyl_ok = jnp.where(pos_a, disc >= 0, cp <= 0)
+
+    hm = hh * (1 + 16 * eps) + 16 * eps * jnp.abs(u)
+    nz_v = v != 0
+    inv_v = 1 / jnp.where(nz_v, v, 1)
+    s1, s2 = (-hm - u) * inv_v, (hm - u) * inv_v
+    slab_lo = jnp.where(nz_v, jnp.minimum(s1, s2), -inf)
+    slab_hi = jnp.where(nz_v, jnp.maximum(s1, s2), inf)
+    slab_ok = nz_v | (jnp.abs(u) <= hm)
+
+    s_min = (t_min * dn_safe - l0) * inv_R
+    s_max = jnp.where(jnp.isinf(t_max), inf, (t_max * dn_safe - l0) * inv_R)
+    lo = jnp.maximum(jnp.maximum(cyl_lo, slab_lo), s_min)
+    hi = jnp.minimum(jnp.minimum(cyl_hi, slab_hi), s_max)
+    candidate = valid & cyl_ok & slab_ok & (lo < hi) & jnp.isfinite(lo) & jnp.isfinite(hi)
+    lo = jnp.where(candidate, lo, 0)
+    hi = jnp.where(candidate, hi, 1)
+
+    # Squared quartic (p s^2 + q s + sig)^2 - 4 (a s^2 + b s + c), made monic.
+    p = a + k * v * v
+    q = b + 2 * k * u * v
+    sig = c + k * u * u + (1 - rr * rr)
+    inv_p2 = 1 / jnp.where(candidate, p * p, 1)
+    B = 2 * p * q * inv_p2
+    C2 = (q * q + 2 * p * sig - 4 * a) * inv_p2
+    D = (2 * q * sig - 4 * b) * inv_p2
+    m1, m2, m3 = quartic_breakpoints((B, C2, D, None), lo, hi, n_crit)
+
+    def h_dh(s):
+        Xp = _axpy(s, ep, X0p)
+        rho = jnp.sqrt(_dot(Xp, Xp))
+        y = u + v * s
+        w = rho - 1
+        n = jnp.sqrt(w * w + k * y * y)
+        drho = _dot(Xp, ep) / rho
+        return n - rr, (w * drho + k * y * v) / n
+
+    xs = (lo, m1, m2, m3, hi)
+    hs = [h_dh(x)[0] for x in xs]
+    neg = [hx < 0 for hx in hs]
+    change = [neg[i] != neg[i + 1] for i in range(4)]
+
+    def polish(i):
+        xl, xr, hl, hr = xs[i], xs[i + 1], hs[i], hs[i + 1]
+        den = hr - hl
+        x0 = xl - hl * (xr - xl) / jnp.where(den != 0, den, 1)
+        x0 = jnp.where((x0 > xl) & (x0 < xr), x0, 0.5 * (xl + xr))
+        return bracketed_newton(h_dh, xl, xr, x0, neg[i], n_root)
+
+    def to_t(s):
+        return (l0 + s * R) / dn_safe
+
+    t_lo, t_hi = t_min, t_max
+    if segment is None:
+        # Polish only the first piece whose ends differ in sign.
+        sel_l, sel_r, sel_hl, sel_hr, sel_neg = xs[3], xs[4], hs[3], hs[4], neg[3]
+        for i in (2, 1, 0):
+            ch = change[i]
+            sel_l = jnp.where(ch, xs[i], sel_l)
+            sel_r = jnp.where(ch, xs[i + 1], sel_r)
+            sel_hl = jnp.where(ch, hs[i], sel_hl)
+            sel_hr = jnp.where(ch, hs[i + 1], sel_hr)
+            sel_neg = jnp.where(ch, neg[i], sel_neg)
+        found = change[0] | change[1] | change[2] | change[3]
+        den = sel_hr - sel_hl
+        x0 = sel_l - sel_hl * (sel_r - sel_l) / jnp.where(den != 0, den, 1)
+        x0 = jnp.where((x0 > sel_l) & (x0 < sel_r), x0, 0.5 * (sel_l + sel_r))
+        s = bracketed_newton(h_dh, sel_l, sel_r, x0, sel_neg, n_root)
+        t = to_t(s)
+        ok = candidate & found & (t > t_lo) & (t <= t_hi)
+        return jnp.where(ok, t, inf)
+
+    ref, sweep = segment
+    ref = _unstack(ref)
+    # Re-project: a rebuilt pytree need not hold a unit, perpendicular ref_dir.
+    ref = _axpy(-_dot(ref, A), A, ref)
+    rn = jnp.sqrt(_dot(ref, ref))
+    ref = tuple(ri / rn for ri in ref)
+    side = (A[1] * ref[2] - A[2] * ref[1], A[2] * ref[0] - A[0] * ref[2], A[0] * ref[1] - A[1] * ref[0])
+    t_best = inf
+    for i in (3, 2, 1, 0):
+        s = polish(i)
+        Xp = _axpy(s, ep, X0p)
+        phi = jnp.arctan2(_dot(Xp, side), _dot(Xp, ref))
+        phi = jnp.where(phi < 0, phi + 2 * math.pi, phi)
+        t = to_t(s)
+        ok = candidate & change[i] & (phi <= sweep) & (t > t_lo) & (t <= t_hi)
+        t_best = jnp.where(ok, t, t_best)
+    return t_best
+
+
+def _implicit(C, A, R, r1, r2, o, d, t):
+    """``G = (rho - R)^2 / r1^2 + y^2 / r2^2 - 1`` at ``o + t d`` (world frame)."""
+    A = A / jnp.linalg.norm(A, axis=-1, keepdims=True)
+    P = o - C + t[..., None] * d
+    y = jnp.sum(P * A, -1)
+    Dp = P - y[..., None] * A
+    rho2 = jnp.sum(Dp * Dp, -1)
+    rho = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1))
+    return (rho - R) ** 2 / r1**2 + (y / r2) ** 2 - 1
+
+
+@jax.custom_jvp
+def _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment):
+    return _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment)
+
+
+@_hit_t.defjvp
+def _hit_t_jvp(primals, tangents):
+    C, A, R, r1, r2, o, d, t_min, t_max, segment = primals
+    dC, dA, dR, dr1, dr2, do, dd_, _, _, _ = tangents
+    t = _hit_t(*primals)
+    hit = jnp.isfinite(t)
+    hit3 = hit[..., None]
+    # Masked lanes get harmless finite values, so reverse mode never meets
+    # 0 * inf there (the double-where trick).
+    ts = jnp.where(hit, t, 0)
+    os_ = jnp.where(hit3, o, 0)
+    ds_ = jnp.where(hit3, d, 1)
+    do = jnp.where(hit3, do, 0)
+    dd_ = jnp.where(hit3, dd_, 0)
+    _, dG = jax.jvp(
+        _implicit, (C, A, R, r1, r2, os_, ds_, ts), (dC, dA, dR, dr1, dr2, do, dd_, jnp.zeros_like(ts))
+    )
+    _, dGdt = jax.jvp(lambda tt: _implicit(C, A, R, r1, r2, os_, ds_, tt), (ts,), (jnp.ones_like(ts),))
+    ok = hit & (dGdt != 0)
+    dt = jnp.where(ok, -dG / jnp.where(ok, dGdt, 1), 0)
+    return t, dt
+
+
+def _normal(C, A, R, r1, r2, o, d, t, hit):
+    """Unit outward normal ``(1 - R/rho) D + (r1/r2)^2 y A`` (Kahler), from ``o - C + t d``."""
+    A = A / jnp.linalg.norm(A, axis=-1, keepdims=True)
+    P = o - C + t[..., None] * d
+    y = jnp.sum(P * A, -1)
+    Dp = P - y[..., None] * A
+    rho2 = jnp.sum(Dp * Dp, -1)
+    good = hit & (rho2 > 0)
+    rho = jnp.sqrt(jnp.where(good, rho2, 1))
+    N = (1 - R / rho)[..., None] * Dp + ((r1 / r2) ** 2 * y)[..., None] * A
+    n2 = jnp.sum(N * N, -1)
+    good = good & (n2 > 0)
+    N = N / jnp.sqrt(jnp.where(good, n2, 1))[..., None]
+    return jnp.where(good[..., None], N, 0)
+
+
+def _check_rays(origins, directions):
+    for name, x in (("origins", origins), ("directions", directions)):
+        if jnp.shape(x)[-1:] != (3,):
+            raise ValueError(f"intersect: {name} must have shape (..., 3), got {jnp.shape(x)}")
+
+
+def intersect(
+    torus: Torus,
+    origins: Float[ArrayLike, "*rays 3"],
+    directions: Float[ArrayLike, "*rays 3"],
+    *,
+    t_min: Float[ArrayLike, "*rays"] = 0.0,
+    t_max: Float[ArrayLike, "*rays"] = math.inf,
+) -> Hit:
+    """First hit of each ray ``P = o + t d`` with ``t_min < t <= t_max``.
+
+    Arguments:
+        torus: a :class:`Torus` (full or segment); its fields may carry batch
+            dimensions that broadcast with the rays' by numpy rules.
+        origins: ``(..., 3)`` ray origins.
+        directions: ``(..., 3)`` ray directions, of any non-zero length; ``t``
+            is in units of that length, so camera rays ``K^-1 [u, v, 1]`` give
+            z-depth.
+        t_min, t_max: the accepted range of ``t`` (broadcast with the rays).
+
+    Returns:
+        A :class:`Hit`. Rays with non-finite components or a zero direction
+        give ``hit=False``, ``t=inf``. Nothing in a ``Hit`` is NaN. The dtype
+        follows the inputs (float32 unless float64 arrays are passed with x64
+        enabled). Works under ``jit``, ``vmap``, ``jvp``, ``jacfwd`` and
+        ``grad``; misses have zero derivatives. A root within rounding of
+        ``t_min`` may be dropped: give secondary rays a small positive
+        ``t_min``.
+    """
+    _check_rays(origins, directions)
+    segment = None
+    leaves = [torus.center, torus.axis, torus.R, torus.r1, torus.r2, origins, directions]
+    if torus.sweep is not None:
+        leaves += [torus.ref_dir, torus.sweep]
+    dtype = jnp.result_type(*leaves, jnp.float32)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    C, A, R, r1, r2 = map(cast, (torus.center, torus.axis, torus.R, torus.r1, torus.r2))
+    o, d = cast(origins), cast(directions)
+    if torus.sweep is not None:
+        segment = (cast(torus.ref_dir), cast(torus.sweep))
+    try:
+        shape = jnp.broadcast_shapes(
+            o.shape[:-1], d.shape[:-1], C.shape[:-1], A.shape[:-1], R.shape, r1.shape, r2.shape,
+            jnp.shape(t_min), jnp.shape(t_max),
+        )
+    except ValueError as err:
+        raise ValueError(
+            f"intersect: batch shapes do not broadcast: origins {o.shape}, directions {d.shape}, "
+            f"torus center {C.shape}, R {R.shape}, r1 {r1.shape}, r2 {r2.shape}"
+        ) from err
+    t_min = jnp.broadcast_to(cast(t_min), shape)
+    t_max = jnp.broadcast_to(cast(t_max), shape)
+    o = jnp.broadcast_to(o, shape + (3,))
+    d = jnp.broadcast_to(d, shape + (3,))
+    t = _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment)
+    hit = jnp.isfinite(t)
+    ts = jnp.where(hit, t, 0)
+    hit3 = hit[..., None]
+    o, d = jnp.where(hit3, o, 0), jnp.where(hit3, d, 0)
+    point = o + ts[..., None] * d
+    normal = _normal(C, A, R, r1, r2, o, d, ts, hit)
+    return Hit(t=t, hit=hit, point=point, normal=normal)
+
