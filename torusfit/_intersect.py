@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._quartic import bracketed_newton, quartic_breakpoints
+from ._quartic import clamped_newton, quartic_breakpoints, regula_falsi
 from ._torus import Torus
 
 
@@ -76,16 +76,16 @@ def _axpy(s, x, y):
     return tuple(s * xi + yi for xi, yi in zip(x, y))
 
 
-def _iterations(dtype) -> tuple[int, int]:
-    """(critical-point iterations, root-polish iterations) for a dtype."""
-    return (6, 7) if jnp.finfo(dtype).bits <= 32 else (8, 10)
+def _iterations(dtype) -> tuple[int, int, int]:
+    """Newton steps for a dtype: (critical points, quartic root, h polish)."""
+    return (5, 5, 2) if jnp.finfo(dtype).bits <= 32 else (7, 7, 3)
 
 
 def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     """The primal kernel: ``t`` of the first hit, ``inf`` where there is none."""
     dtype = o.dtype
     eps = jnp.finfo(dtype).eps
-    n_crit, n_root = _iterations(dtype)
+    n_crit, n_quartic, n_h = _iterations(dtype)
     inf = jnp.asarray(jnp.inf, dtype)
 
     C, A, o, d = map(_unstack, (C, A, o, d))
@@ -101,13 +101,18 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     e = tuple(di / dn_safe for di in d)
 
     # Local frame: origin at the closest approach to the centre, lengths / R.
+    # (Quantities used by many later stages are formed by a division: XLA
+    # keeps the result of an expensive op in memory rather than recomputing
+    # the whole chain that leads to it inside every consumer.)
     l0 = -_dot(Q, e)
+    Xw = _axpy(l0, e, Q)
+    uw = _dot(A, Xw)
+    vd = _dot(A, d)
+    X0p = tuple((xi - uw * ai) / R for xi, ai in zip(Xw, A))  # perpendicular to the axis
+    ep = tuple((di - vd * ai) / dn_safe for di, ai in zip(d, A))
+    u = uw / R
+    v = vd / dn_safe
     inv_R = 1 / R
-    X0 = tuple((qi + l0 * ei) * inv_R for qi, ei in zip(Q, e))
-    u = _dot(A, X0)
-    v = _dot(A, e)
-    X0p = _axpy(-u, A, X0)  # components perpendicular to the axis
-    ep = _axpy(-v, A, e)
     a = _dot(ep, ep)
     b = 2 * _dot(X0p, ep)
     c = _dot(X0p, X0p)
@@ -149,55 +154,66 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     p = a + k * v * v
     q = b + 2 * k * u * v
     sig = c + k * u * u + (1 - rr * rr)
-    inv_p2 = 1 / jnp.where(candidate, p * p, 1)
-    B = 2 * p * q * inv_p2
-    C2 = (q * q + 2 * p * sig - 4 * a) * inv_p2
-    D = (2 * q * sig - 4 * b) * inv_p2
-    m1, m2, m3 = quartic_breakpoints((B, C2, D, None), lo, hi, n_crit)
+    p2 = jnp.where(candidate, p * p, 1)
+    B = 2 * p * q / p2
+    C2 = (q * q + 2 * p * sig - 4 * a) / p2
+    D = (2 * q * sig - 4 * b) / p2
+    E = (sig * sig - 4 * c) / p2
+    xs = (lo, *quartic_breakpoints(B, C2, D, lo, hi, n_crit), hi)
 
-    def h_dh(s):
-        Xp = _axpy(s, ep, X0p)
-        rho = jnp.sqrt(_dot(Xp, Xp))
-        y = u + v * s
-        w = rho - 1
-        n = jnp.sqrt(w * w + k * y * y)
-        drho = _dot(Xp, ep) / rho
-        return n - rr, (w * drho + k * y * v) / n
+    def F_dF(x):
+        f = (((x + B) * x + C2) * x + D) * x + E
+        df = ((4 * x + 3 * B) * x + 2 * C2) * x + D
+        return f, df
 
-    xs = (lo, m1, m2, m3, hi)
-    hs = [h_dh(x)[0] for x in xs]
-    neg = [hx < 0 for hx in hs]
-    change = [neg[i] != neg[i + 1] for i in range(4)]
+    def g_dg(x):
+        # g = (rho - 1)^2 + k y^2 - rr^2 from the point itself: its rounding
+        # error is a few ulps of R whatever r1 / R, unlike the expanded quartic.
+        Xp = _axpy(x, ep, X0p)
+        rho2 = _dot(Xp, Xp)
+        inv_rho = jax.lax.rsqrt(rho2)
+        w = rho2 * inv_rho - 1
+        y = u + v * x
+        g = w * w + k * y * y - rr * rr
+        dg = 2 * (_dot(Xp, ep) * (1 - inv_rho) + k * y * v)
+        return g, dg
 
-    def polish(i):
-        xl, xr, hl, hr = xs[i], xs[i + 1], hs[i], hs[i + 1]
-        den = hr - hl
-        x0 = xl - hl * (xr - xl) / jnp.where(den != 0, den, 1)
-        x0 = jnp.where((x0 > xl) & (x0 < xr), x0, 0.5 * (xl + xr))
-        return bracketed_newton(h_dh, xl, xr, x0, neg[i], n_root)
+    def g_only(x):
+        # Divided by rr^2 (the implicit G of the world frame): XLA then stores
+        # the value instead of recomputing it in every consumer.
+        Xp = _axpy(x, ep, X0p)
+        w = jnp.sqrt(_dot(Xp, Xp)) - 1
+        y = u + v * x
+        return (w * w + k * y * y) / (rr * rr) - 1
 
-    def to_t(s):
-        return (l0 + s * R) / dn_safe
+    neg = [g_only(x) < 0 for x in xs]
+    change = [neg[i] != neg[i + 1] for i in range(len(xs) - 1)]
 
-    t_lo, t_hi = t_min, t_max
+    def polish(xl, xr):
+        # Clamped Newton on the quartic (monotone and of one convexity on the
+        # piece), then on g, whose rounding error does not grow as r1/R shrinks.
+        x = regula_falsi(xl, xr, F_dF(xl)[0], F_dF(xr)[0])
+        x = clamped_newton(F_dF, x, xl, xr, n_quartic)
+        return clamped_newton(g_dg, x, xl, xr, n_h)
+
+    def to_t(x):
+        return (l0 + x * R) / dn_safe
+
     if segment is None:
         # Polish only the first piece whose ends differ in sign.
-        sel_l, sel_r, sel_hl, sel_hr, sel_neg = xs[3], xs[4], hs[3], hs[4], neg[3]
-        for i in (2, 1, 0):
-            ch = change[i]
-            sel_l = jnp.where(ch, xs[i], sel_l)
-            sel_r = jnp.where(ch, xs[i + 1], sel_r)
-            sel_hl = jnp.where(ch, hs[i], sel_hl)
-            sel_hr = jnp.where(ch, hs[i + 1], sel_hr)
-            sel_neg = jnp.where(ch, neg[i], sel_neg)
-        found = change[0] | change[1] | change[2] | change[3]
-        den = sel_hr - sel_hl
-        x0 = sel_l - sel_hl * (sel_r - sel_l) / jnp.where(den != 0, den, 1)
-        x0 = jnp.where((x0 > sel_l) & (x0 < sel_r), x0, 0.5 * (sel_l + sel_r))
-        s = bracketed_newton(h_dh, sel_l, sel_r, x0, sel_neg, n_root)
-        t = to_t(s)
-        ok = candidate & found & (t > t_lo) & (t <= t_hi)
-        return jnp.where(ok, t, inf)
+        xl, xr = xs[-2], xs[-1]
+        for i in reversed(range(len(change) - 1)):
+            xl = jnp.where(change[i], xs[i], xl)
+            xr = jnp.where(change[i], xs[i + 1], xr)
+        found = change[0]
+        for ch in change[1:]:
+            found = found | ch
+        x = polish(xl, xr)
+        t = to_t(x)
+        ok = candidate & found & (t > t_min) & (t <= t_max)
+        # The same quotient again, with the mask inside: XLA then stores the
+        # result instead of re-deriving the mask in every consumer of t.
+        return jnp.where(ok, l0 + x * R, inf) / dn_safe
 
     ref, sweep = segment
     ref = _unstack(ref)
@@ -207,13 +223,13 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     ref = tuple(ri / rn for ri in ref)
     side = (A[1] * ref[2] - A[2] * ref[1], A[2] * ref[0] - A[0] * ref[2], A[0] * ref[1] - A[1] * ref[0])
     t_best = inf
-    for i in (3, 2, 1, 0):
-        s = polish(i)
-        Xp = _axpy(s, ep, X0p)
+    for i in reversed(range(len(change))):
+        x = polish(xs[i], xs[i + 1])
+        Xp = _axpy(x, ep, X0p)
         phi = jnp.arctan2(_dot(Xp, side), _dot(Xp, ref))
         phi = jnp.where(phi < 0, phi + 2 * math.pi, phi)
-        t = to_t(s)
-        ok = candidate & change[i] & (phi <= sweep) & (t > t_lo) & (t <= t_hi)
+        t = to_t(x)
+        ok = candidate & change[i] & (phi <= sweep) & (t > t_min) & (t <= t_max)
         t_best = jnp.where(ok, t, t_best)
     return t_best
 
@@ -257,20 +273,33 @@ def _hit_t_jvp(primals, tangents):
     return t, dt
 
 
-def _normal(C, A, R, r1, r2, o, d, t, hit):
-    """Unit outward normal ``(1 - R/rho) D + (r1/r2)^2 y A`` (Kahler), from ``o - C + t d``."""
-    A = A / jnp.linalg.norm(A, axis=-1, keepdims=True)
-    P = o - C + t[..., None] * d
-    y = jnp.sum(P * A, -1)
-    Dp = P - y[..., None] * A
-    rho2 = jnp.sum(Dp * Dp, -1)
+def _point_normal(C, A, R, r1, r2, o, d, t, hit):
+    """``o + t d`` and the unit outward normal ``(1 - R/rho) D + (r1/r2)^2 y A``
+    (Kahler's formula) from ``P = o - C + t d``; zeros where ``hit`` is False.
+
+    Works on x/y/z component arrays (XLA on CPU runs those faster than
+    reductions over a trailing axis of 3).
+    """
+    C, A, o, d = map(_unstack, (C, A, o, d))
+    an = jnp.sqrt(_dot(A, A))
+    A = tuple(ai / an for ai in A)
+    td = tuple(t * di for di in d)
+    point = tuple(oi + x for oi, x in zip(o, td))
+    P = tuple((oi - ci) + x for oi, ci, x in zip(o, C, td))
+    y = _dot(P, A)
+    Dp = _axpy(-y, A, P)
+    rho2 = _dot(Dp, Dp)
     good = hit & (rho2 > 0)
-    rho = jnp.sqrt(jnp.where(good, rho2, 1))
-    N = (1 - R / rho)[..., None] * Dp + ((r1 / r2) ** 2 * y)[..., None] * A
-    n2 = jnp.sum(N * N, -1)
+    scale = 1 - R * jax.lax.rsqrt(jnp.where(good, rho2, 1))
+    ky = (r1 / r2) ** 2 * y
+    N = tuple(scale * di + ky * ai for di, ai in zip(Dp, A))
+    n2 = _dot(N, N)
     good = good & (n2 > 0)
-    N = N / jnp.sqrt(jnp.where(good, n2, 1))[..., None]
-    return jnp.where(good[..., None], N, 0)
+    inv_n = jax.lax.rsqrt(jnp.where(good, n2, 1))
+    zero = jnp.zeros_like(t)
+    point = jnp.stack([jnp.where(hit, x, zero) for x in point], -1)
+    normal = jnp.stack([jnp.where(good, x * inv_n, zero) for x in N], -1)
+    return point, normal
 
 
 def _check_rays(origins, directions):
@@ -330,16 +359,21 @@ def intersect(
             f"intersect: batch shapes do not broadcast: origins {o.shape}, directions {d.shape}, "
             f"torus center {C.shape}, R {R.shape}, r1 {r1.shape}, r2 {r2.shape}"
         ) from err
-    t_min = jnp.broadcast_to(cast(t_min), shape)
-    t_max = jnp.broadcast_to(cast(t_max), shape)
+    t_min, t_max = cast(t_min), cast(t_max)
+    args = (C, A, R, r1, r2, o, d, t_min, t_max, segment)
+    return _hit(shape, *args)
+
+
+def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
     o = jnp.broadcast_to(o, shape + (3,))
     d = jnp.broadcast_to(d, shape + (3,))
+    t_min = jnp.broadcast_to(t_min, shape)
+    t_max = jnp.broadcast_to(t_max, shape)
     t = _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment)
     hit = jnp.isfinite(t)
     ts = jnp.where(hit, t, 0)
     hit3 = hit[..., None]
     o, d = jnp.where(hit3, o, 0), jnp.where(hit3, d, 0)
-    point = o + ts[..., None] * d
-    normal = _normal(C, A, R, r1, r2, o, d, ts, hit)
+    point, normal = _point_normal(C, A, R, r1, r2, o, d, ts, hit)
     return Hit(t=t, hit=hit, point=point, normal=normal)
 

@@ -36,47 +36,54 @@ def sorted_quadratic_roots(
     return jnp.where(real, lo, vertex), jnp.where(real, hi, vertex), real
 
 
-def bracketed_newton(
+def clamped_newton(
     f_df: Callable[[FloatArr], tuple[FloatArr, FloatArr]],
+    x: FloatArr,
     lo: FloatArr,
     hi: FloatArr,
-    x: FloatArr,
-    lo_negative: Bool[Array, "..."],
     n_iter: int,
 ) -> FloatArr:
-    """Newton's method kept inside a shrinking sign-change bracket ``[lo, hi]``.
+    """Newton's method with each iterate clamped to ``[lo, hi]``.
 
-    ``lo_negative`` says which end has ``f < 0``. A Newton step that leaves the
-    bracket (or is NaN) is replaced by bisection, so the iteration can never
-    escape and converges quadratically once close. ``x`` is the start.
+    Meant for a function that is monotone with constant convexity on
+    ``[lo, hi]`` and changes sign there: after at most one step the iterates
+    lie on the Fourier side of the root (where ``f f'' > 0``) and then
+    approach it monotonically, so no bracket needs to be carried (XLA then
+    keeps one array of state per step instead of three). The step is formed
+    as one quotient ``(x f' - f) / f'`` so that XLA stores each iterate instead
+    of re-deriving the whole chain of earlier steps in every later one; a NaN
+    step (only at an exact double root) restarts from the middle.
     """
+    mid = 0.5 * (lo + hi)
     for _ in range(n_iter):
         f, df = f_df(x)
-        right = (f < 0) == lo_negative  # the root lies to the right of x
-        lo = jnp.where(right, x, lo)
-        hi = jnp.where(right, hi, x)
-        step = x - f / df
-        x = jnp.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
+        step = (x * df - f) / df
+        x = jnp.clip(jnp.where(step == step, step, mid), lo, hi)
     return x
 
 
-def quartic_breakpoints(
-    coeffs: tuple[FloatArr, FloatArr, FloatArr, FloatArr],
-    lo: FloatArr,
-    hi: FloatArr,
-    n_iter: int,
-) -> tuple[FloatArr, FloatArr, FloatArr]:
-    """Points ``lo <= m1 <= m2 <= m3 <= hi`` that cut ``[lo, hi]`` into pieces on
-    which the monic quartic ``x**4 + B x**3 + C x**2 + D x + E`` is monotone.
+def regula_falsi(a: FloatArr, b: FloatArr, fa: FloatArr, fb: FloatArr) -> FloatArr:
+    """The secant root on ``[a, b]``, or the midpoint where it is undefined."""
+    den = fb - fa
+    x = a - fa * (b - a) / jnp.where(den != 0, den, 1)
+    return jnp.where((x >= a) & (x <= b), x, 0.5 * (a + b))
 
-    ``coeffs`` is ``(B, C, D)`` and an unused slot (the constant term does not
-    move critical points). The roots of the second derivative (closed form)
-    split the interval into at most three pieces on which the derivative is
-    monotone; the derivative's root in each piece (if it changes sign there) is
-    found by bracketed Newton. A piece without a critical point gets its left
-    end, which is harmless: it only splits a monotone piece in two.
+
+def quartic_breakpoints(
+    B: FloatArr, C: FloatArr, D: FloatArr, lo: FloatArr, hi: FloatArr, n_iter: int
+) -> tuple[FloatArr, ...]:
+    """Points ``lo <= x1 <= ... <= x5 <= hi`` that cut ``[lo, hi]`` into six
+    pieces on each of which the monic quartic ``F = x^4 + B x^3 + C x^2 + D x + E``
+    is monotone and of constant convexity.
+
+    The roots ``i1 <= i2`` of ``F''`` (closed form) and the inflection point
+    ``(i1 + i2) / 2`` of ``F'`` cut the interval into pieces on which ``F'`` is
+    monotone and of constant convexity; ``F'`` has at most one root in
+    ``[lo, i1]``, in ``[i1, i2]`` and in ``[i2, hi]``, found by clamped Newton.
+    Returns ``(m1, i1, m2, i2, m3)``, clipped to ``[lo, hi]``, where a piece
+    without a critical point ``m`` gets its left end (which only splits a
+    monotone piece in two).
     """
-    B, C, D, _ = coeffs
     b3, c3, d3 = 0.75 * B, 0.5 * C, 0.25 * D  # F'/4 = x^3 + b3 x^2 + c3 x + d3
 
     def dcubic(x):
@@ -84,22 +91,24 @@ def quartic_breakpoints(
         df = (3 * x + 2 * b3) * x + c3
         return f, df
 
-    # F''/12 = x^2 + (B/2) x + C/6
+    # F''/12 = x^2 + (B/2) x + C/6; without real roots both are the vertex.
     i1, i2, _ = sorted_quadratic_roots(0.5 * B, C / 6)
+    mid = jnp.clip(-0.25 * B, lo, hi)
     i1 = jnp.clip(i1, lo, hi)
     i2 = jnp.clip(i2, lo, hi)
-    ends = (lo, i1, i2, hi)
-    fvals = [dcubic(x)[0] for x in ends]
-    mids = []
-    for j in range(3):
-        a, b = ends[j], ends[j + 1]
-        fa, fb = fvals[j], fvals[j + 1]
+    f_lo, f_i1, f_mid, f_i2, f_hi = (dcubic(x)[0] for x in (lo, i1, mid, i2, hi))
+
+    def root_in(a, b, fa, fb):
         change = (fa < 0) != (fb < 0)
-        # Start from the secant (regula falsi) point: on a monotone piece it
-        # lies inside the bracket and is usually close.
-        denom = fb - fa
-        x0 = jnp.where(change & (denom != 0), a - fa * (b - a) / jnp.where(denom != 0, denom, 1), 0.5 * (a + b))
-        x0 = jnp.clip(x0, a, b)
-        m = bracketed_newton(dcubic, a, b, x0, fa < 0, n_iter)
-        mids.append(jnp.where(change, m, a))
-    return mids[0], mids[1], mids[2]
+        x = clamped_newton(dcubic, regula_falsi(a, b, fa, fb), a, b, n_iter)
+        return jnp.where(change, x, a), change
+
+    m1, _ = root_in(lo, i1, f_lo, f_i1)
+    # F' is monotone on [i1, i2], so at most one of its halves holds a root.
+    left = (f_i1 < 0) != (f_mid < 0)
+    a = jnp.where(left, i1, mid)
+    b = jnp.where(left, mid, i2)
+    m2, _ = root_in(a, b, jnp.where(left, f_i1, f_mid), jnp.where(left, f_mid, f_i2))
+    m2 = jnp.maximum(m2, i1)
+    m3, _ = root_in(i2, hi, f_i2, f_hi)
+    return m1, i1, m2, i2, m3
