@@ -144,6 +144,9 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
 
     s_min = (t_min * dn_safe - l0) * inv_R
     s_max = jnp.where(jnp.isinf(t_max), inf, (t_max * dn_safe - l0) * inv_R)
+    # A root at t_max itself must not be lost to rounding (t <= t_max is
+    # checked on the returned t); t_min stays exact since t > t_min is strict.
+    s_max = s_max + 16 * eps * (jnp.abs(s_max) + 1 + jnp.abs(l0) * inv_R)
     lo = jnp.maximum(jnp.maximum(cyl_lo, slab_lo), s_min)
     hi = jnp.minimum(jnp.minimum(cyl_hi, slab_hi), s_max)
     candidate = valid & cyl_ok & slab_ok & (lo < hi) & jnp.isfinite(lo) & jnp.isfinite(hi)

@@ -1,0 +1,228 @@
+"""torusfit.intersect: hand-computed cases, the API contract and bad input."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import torusfit
+from torusfit import Torus, intersect
+
+DTYPES = [np.float32, np.float64]
+TOL = {np.float32: 2e-6, np.float64: 1e-13}
+
+
+def _torus(dtype, R=1.0, r1=0.25, r2=None, **seg):
+    r2 = r1 if r2 is None else r2
+    return Torus(
+        np.zeros(3, dtype), np.array([0, 0, 1], dtype), dtype(R), dtype(r1), dtype(r2), **seg
+    )
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_hand_computed_hits(dtype):
+    T = _torus(dtype)
+    o = np.array([[-5, 0, 0], [0, 0, 0], [1, 0, 5], [0, 0, 5], [-5, 0, 0.1]], dtype)
+    d = np.array([[1, 0, 0], [1, 0, 0], [0, 0, -1], [0, 0, -1], [2, 0, 0]], dtype)
+    h = intersect(T, o, d)
+    assert h.t.dtype == dtype and h.point.dtype == dtype and h.normal.dtype == dtype
+    # outer equator; inner equator from the centre; top of the tube; down the
+    # hole (miss); off-centre at height 0.1 with |d| = 2 (t in units of |d|).
+    xo = 1 + math.sqrt(0.25**2 - 0.1**2)
+    expect = [3.75, 0.75, 4.75, math.inf, (5 - xo) / 2]
+    np.testing.assert_allclose(np.asarray(h.t, np.float64), expect, rtol=TOL[dtype])
+    np.testing.assert_array_equal(np.asarray(h.hit), [True, True, True, False, True])
+    np.testing.assert_allclose(h.normal[0], [-1, 0, 0], atol=TOL[dtype])
+    np.testing.assert_allclose(h.normal[1], [-1, 0, 0], atol=TOL[dtype])
+    np.testing.assert_allclose(h.normal[2], [0, 0, 1], atol=TOL[dtype])
+    np.testing.assert_array_equal(h.point[3], 0)
+    np.testing.assert_array_equal(h.normal[3], 0)
+    np.testing.assert_allclose(h.point[4], [-xo, 0, 0.1], atol=4 * TOL[dtype])
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_elliptical_section(dtype):
+    # r1 radial 0.2, r2 axial 0.5: the top of the tube is at height r2, the
+    # outer equator at R + r1.
+    T = _torus(dtype, R=1.0, r1=0.2, r2=0.5)
+    o = np.array([[1, 0, 3], [-4, 0, 0], [0, -4, 0.25]], dtype)
+    d = np.array([[0, 0, -1], [1, 0, 0], [0, 1, 0]], dtype)
+    h = intersect(T, o, d)
+    y_at = 1 + 0.2 * math.sqrt(1 - (0.25 / 0.5) ** 2)
+    np.testing.assert_allclose(np.asarray(h.t, np.float64), [2.5, 2.8, 4 - y_at], rtol=TOL[dtype])
+    # Kahler's elliptical normal (x - R)/x D + y (r1/r2)^2 A at the third hit.
+    n = np.array([0, -(y_at - 1), 0.25 * (0.2 / 0.5) ** 2])
+    np.testing.assert_allclose(h.normal[2], n / np.linalg.norm(n), atol=10 * TOL[dtype])
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_t_range_selects_later_roots(dtype):
+    T = _torus(dtype)
+    o = np.array([-5, 0, 0], dtype)
+    d = np.array([1, 0, 0], dtype)
+    ts = [3.75, 4.25, 5.75, 6.25]
+    for lo, want in zip([0, 4, 5, 6], ts):
+        h = intersect(T, o, d, t_min=lo)
+        np.testing.assert_allclose(float(h.t), want, rtol=TOL[dtype])
+    assert not intersect(T, o, d, t_max=3.7).hit
+    assert intersect(T, o, d, t_max=3.75).hit  # t <= t_max is inclusive
+    assert not intersect(T, o, d, t_min=6.3).hit
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_segment_returns_first_root_in_range(dtype):
+    # Quarter torus in the first quadrant (from +x, 90 degrees about +z).
+    seg = dict(ref_dir=np.array([1, 0, 0], dtype), sweep=dtype(math.pi / 2))
+    T = _torus(dtype, **seg)
+    o = np.array([[-5, 1, 0], [-5, -1, 0], [1, 5, 0]], dtype)
+    d = np.array([[1, 0, 0], [1, 0, 0], [0, -1, 0]], dtype)
+    h = intersect(T, o, d)
+    # Row 0 enters at x = -0.75 (second quadrant: not in the segment) and
+    # leaves at x = +0.75 (in it). Row 1 never enters the first quadrant.
+    # Row 2 comes down the x = 1 line and enters at y = 0.75, inside the range.
+    np.testing.assert_allclose(float(h.t[0]), 5.75, rtol=TOL[dtype])
+    assert not bool(h.hit[1])
+    np.testing.assert_allclose(float(h.t[2]), 4.25, rtol=TOL[dtype])
+    # The full torus sees the entry point.
+    np.testing.assert_allclose(float(intersect(_torus(dtype), o[0], d[0]).t), 4.25, rtol=TOL[dtype])
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_spindle_torus_has_no_ghost_roots(dtype):
+    # R = 1, r = 1.5: at distance 0.2 from the axis the surface is at
+    # |y| = sqrt(2.25 - 0.8^2); the squared quartic also has ghost roots at
+    # |y| = sqrt(2.25 - 1.2^2) = 0.9 from the mirrored section.
+    T = _torus(dtype, R=1.0, r1=1.5)
+    y = math.sqrt(2.25 - 0.64)
+    h = intersect(T, np.array([0.2, 0, 0], dtype), np.array([0, 0, 1], dtype))
+    np.testing.assert_allclose(float(h.t), y, rtol=TOL[dtype])
+    h = intersect(T, np.array([0.2, 0, 5], dtype), np.array([0, 0, -1], dtype))
+    np.testing.assert_allclose(float(h.t), 5 - y, rtol=TOL[dtype])
+
+
+def test_default_dtype_is_float32_and_x64_untouched():
+    T = Torus.circular(jnp.zeros(3, jnp.float32), jnp.array([0, 0, 1.0], jnp.float32), 1.0, 0.3)
+    h = intersect(T, jnp.array([-5, 0, 0], jnp.float32), jnp.array([1, 0, 0], jnp.float32))
+    assert h.t.dtype == jnp.float32
+    assert jax.config.read("jax_enable_x64")  # conftest's choice, not the library's
+
+
+@pytest.mark.parametrize(
+    "ray",
+    [
+        ([np.nan, 0, 0], [1, 0, 0]),
+        ([-5, 0, 0], [np.inf, 0, 0]),
+        ([-5, 0, 0], [0, 0, 0]),
+        ([np.inf, 0, 0], [1, 0, 0]),
+        ([-5, 0, 0], [np.nan, 1, 0]),
+    ],
+)
+@pytest.mark.parametrize("jit", [False, True])
+def test_bad_rays_give_clean_misses(ray, jit):
+    T = _torus(np.float64)
+    f = jax.jit(intersect) if jit else intersect
+    h = f(T, np.array(ray[0], float), np.array(ray[1], float))
+    assert not bool(h.hit)
+    assert float(h.t) == math.inf
+    for leaf in (h.point, h.normal):
+        assert np.all(np.asarray(leaf) == 0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(center=[np.nan, 0, 0]), "center"),
+        (dict(axis=[0, 0, 0]), "axis"),
+        (dict(axis=[0, np.inf, 1]), "axis"),
+        (dict(R=0.0), "R"),
+        (dict(R=-1.0), "R"),
+        (dict(r1=0.0), "r1"),
+        (dict(r2=-0.1), "r2"),
+        (dict(r2=np.nan), "r2"),
+        (dict(ref_dir=[0, 0, 1], sweep=1.0), "ref_dir"),
+        (dict(ref_dir=[1, 0, 0], sweep=0.0), "sweep"),
+        (dict(ref_dir=[1, 0, 0], sweep=7.0), "sweep"),
+        (dict(ref_dir=[1, 0, 0]), "sweep"),
+    ],
+)
+def test_invalid_torus_raises_naming_the_field(kwargs, field):
+    base = dict(center=[0, 0, 0], axis=[0, 0, 1], R=1.0, r1=0.2, r2=0.2)
+    base.update(kwargs)
+    with pytest.raises(ValueError, match=field):
+        Torus(**{k: np.asarray(v, float) for k, v in base.items()})
+
+
+def test_bad_shapes_raise():
+    T = _torus(np.float64)
+    with pytest.raises(ValueError, match="origins"):
+        intersect(T, np.zeros((4, 2)), np.ones((4, 3)))
+    with pytest.raises(ValueError, match="directions"):
+        intersect(T, np.zeros((4, 3)), np.ones(3 * 4))
+    with pytest.raises(ValueError, match="broadcast"):
+        intersect(T, np.zeros((4, 3)), np.ones((5, 3)))
+    with pytest.raises(ValueError, match="center"):
+        Torus(np.zeros(2), np.array([0, 0, 1.0]), 1.0, 0.1, 0.1)
+
+
+def test_traced_values_are_not_checked():
+    # Under jit the constructor cannot inspect values and must not fail.
+    @jax.jit
+    def f(R):
+        return intersect(Torus.circular(jnp.zeros(3), jnp.array([0, 0, 1.0]), R, 0.25),
+                         jnp.array([-5.0, 0, 0]), jnp.array([1.0, 0, 0])).t
+
+    np.testing.assert_allclose(float(f(1.0)), 3.75, rtol=1e-13)
+
+
+def test_unnormalised_axis_in_rebuilt_pytree():
+    # Equinox / optimistix rebuild modules without __init__: the axis may then
+    # be of any length, and ref_dir need not be perpendicular.
+    T = _torus(np.float64, ref_dir=np.array([1.0, 0, 0]), sweep=math.pi / 2)
+    T2 = Torus.__new__(Torus)
+    object.__setattr__(T2, "center", T.center)
+    object.__setattr__(T2, "axis", T.axis * 7.0)
+    for name in ("R", "r1", "r2", "sweep"):
+        object.__setattr__(T2, name, getattr(T, name))
+    object.__setattr__(T2, "ref_dir", T.ref_dir * 2 + T.axis * 0.5)
+    o = np.array([[-5, 1, 0], [1, 5, 0.0]])
+    d = np.array([[1, 0, 0], [0, -1, 0.0]])
+    np.testing.assert_allclose(intersect(T2, o, d).t, intersect(T, o, d).t, rtol=1e-14)
+
+
+def test_batched_tori_broadcast_and_vmap():
+    rng = np.random.default_rng(1)
+    S = 4
+    C = rng.normal(size=(S, 3))
+    A = rng.normal(size=(S, 3))
+    R = rng.uniform(1, 2, S)
+    r1 = rng.uniform(0.1, 0.5, S)
+    r2 = rng.uniform(0.1, 0.5, S)
+    tori = Torus(C, A, R, r1, r2)
+    assert tori.batch_shape == (S,)
+    o = C[:, None, :] + rng.normal(size=(S, 7, 3)) * 5
+    d = C[:, None, :] - o + rng.normal(size=(S, 7, 3))
+    # Fields of shape (S,) against rays (S, 7): broadcast with a new axis.
+    expanded = jax.tree.map(lambda x: x[:, None] if x.ndim == 1 else x[:, None, :], tori)
+    h = intersect(expanded, o, d)
+    hv = jax.vmap(intersect)(tori, o, d)
+    for i in range(S):
+        hi = intersect(Torus(C[i], A[i], R[i], r1[i], r2[i]), o[i], d[i])
+        np.testing.assert_allclose(h.t[i], hi.t, rtol=1e-13)
+        np.testing.assert_allclose(hv.t[i], hi.t, rtol=1e-13)
+        np.testing.assert_allclose(hv.normal[i], hi.normal, atol=1e-12)
+    assert np.isfinite(np.asarray(h.t)).any()
+
+
+def test_volume_and_size():
+    T = _torus(np.float64, R=2.0, r1=0.5, r2=0.25)
+    np.testing.assert_allclose(float(T.volume()), 2 * math.pi**2 * 2 * 0.5 * 0.25)
+    np.testing.assert_allclose(float(T.size), 2.5)
+    half = _torus(np.float64, R=2.0, r1=0.5, r2=0.25, ref_dir=np.array([1.0, 0, 0]), sweep=math.pi)
+    np.testing.assert_allclose(float(half.volume()), math.pi**2 * 2 * 0.5 * 0.25)
+    assert half.is_segment and not T.is_segment
+
+
+def test_public_api():
+    assert torusfit.Hit is not None and callable(torusfit.intersect)
