@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._quartic import clamped_newton, quartic_breakpoints, regula_falsi
+from ._quartic import clamped_newton, quartic_breakpoints, regula_falsi, taylor2_step
 from ._torus import Torus
 
 
@@ -169,17 +169,22 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
         df = ((4 * x + 3 * B) * x + 2 * C2) * x + D
         return f, df
 
-    def g_dg(x):
+    def g_derivs(x):
         # g = (rho - 1)^2 + k y^2 - rr^2 from the point itself: its rounding
         # error is a few ulps of R whatever r1 / R, unlike the expanded quartic.
         Xp = _axpy(x, ep, X0p)
         rho2 = _dot(Xp, Xp)
-        inv_rho = jax.lax.rsqrt(rho2)
-        w = rho2 * inv_rho - 1
+        pos = rho2 > 0
+        inv_rho = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, rho2, 1)), 0)
+        rho = rho2 * inv_rho
+        drho = _dot(Xp, ep) * inv_rho
+        d2rho = (a - drho * drho) * inv_rho
+        w = rho - 1
         y = u + v * x
         g = w * w + k * y * y - rr * rr
-        dg = 2 * (_dot(Xp, ep) * (1 - inv_rho) + k * y * v)
-        return g, dg
+        dg = 2 * (w * drho + k * y * v)
+        d2g = 2 * (drho * drho + w * d2rho + k * v * v)
+        return g, dg, d2g
 
     def g_only(x):
         # Divided by rr^2 (the implicit G of the world frame): XLA then stores
@@ -192,26 +197,40 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     neg = [g_only(x) < 0 for x in xs]
     change = [neg[i] != neg[i + 1] for i in range(len(xs) - 1)]
 
-    def polish(xl, xr):
+    def polish(xl, xr, m_right):
+        # Start from the quartic's second-order Taylor model at the piece's
+        # critical-point end (exact in the limit of a near-double root, where
+        # Newton would only halve the error per step), else regula falsi.
+        e = jnp.where(m_right, xr, xl)
+        fe, dfe = F_dF(e)
+        d2fe = (12 * e + 6 * B) * e + 2 * C2
+        x = taylor2_step(e, fe, dfe, d2fe, xl, xr, regula_falsi(xl, xr, F_dF(xl)[0], F_dF(xr)[0]))
         # Clamped Newton on the quartic (monotone and of one convexity on the
-        # piece), then on g, whose rounding error does not grow as r1/R shrinks.
-        x = regula_falsi(xl, xr, F_dF(xl)[0], F_dF(xr)[0])
+        # piece), then second-order steps on g, whose rounding error does not
+        # grow as r1 / R shrinks and which stay fast at near-double roots.
         x = clamped_newton(F_dF, x, xl, xr, n_quartic)
-        return clamped_newton(g_dg, x, xl, xr, n_h)
+        for _ in range(n_h):
+            g, dg, d2g = g_derivs(x)
+            newton = jnp.clip(x - g / jnp.where(dg != 0, dg, 1), xl, xr)
+            x = taylor2_step(x, g, dg, d2g, xl, xr, newton)
+        return x
 
     def to_t(x):
         return (l0 + x * R) / dn_safe
 
     if segment is None:
         # Polish only the first piece whose ends differ in sign.
-        xl, xr = xs[-2], xs[-1]
+        # Pieces alternate: [lo, m1], [m1, i1], [i1, m2], ... so the critical
+        # point is the right end of even pieces and the left end of odd ones.
+        xl, xr, m_right = xs[-2], xs[-1], False
         for i in reversed(range(len(change) - 1)):
             xl = jnp.where(change[i], xs[i], xl)
             xr = jnp.where(change[i], xs[i + 1], xr)
+            m_right = jnp.where(change[i], i % 2 == 0, m_right)
         found = change[0]
         for ch in change[1:]:
             found = found | ch
-        x = polish(xl, xr)
+        x = polish(xl, xr, m_right)
         t = to_t(x)
         ok = candidate & found & (t > t_min) & (t <= t_max)
         # The same quotient again, with the mask inside: XLA then stores the
@@ -227,7 +246,7 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     side = (A[1] * ref[2] - A[2] * ref[1], A[2] * ref[0] - A[0] * ref[2], A[0] * ref[1] - A[1] * ref[0])
     t_best = inf
     for i in reversed(range(len(change))):
-        x = polish(xs[i], xs[i + 1])
+        x = polish(xs[i], xs[i + 1], i % 2 == 0)
         Xp = _axpy(x, ep, X0p)
         phi = jnp.arctan2(_dot(Xp, side), _dot(Xp, ref))
         phi = jnp.where(phi < 0, phi + 2 * math.pi, phi)

@@ -62,6 +62,30 @@ def clamped_newton(
     return x
 
 
+def taylor2_step(
+    x: FloatArr, f: FloatArr, df: FloatArr, d2f: FloatArr, lo: FloatArr, hi: FloatArr, fallback: FloatArr
+) -> FloatArr:
+    """The root in ``[lo, hi]`` nearest ``x`` of the second-order Taylor model
+    ``f + df d + d2f d^2 / 2``, else ``fallback``.
+
+    Unlike Newton, which only halves the error per step near a double root,
+    this is exact for a parabola, so it finds the two close roots of a nearly
+    tangent ray in one step.
+    """
+    disc = df * df - 2 * d2f * f
+    real = disc >= 0
+    sq = jnp.sqrt(jnp.where(real, disc, 0))
+    qq = -(df + jnp.where(df >= 0, sq, -sq))
+    best = fallback
+    best_d = jnp.full_like(x, jnp.inf)
+    for cand in (2 * f / jnp.where(qq != 0, qq, 1), qq / jnp.where(d2f != 0, d2f, 1)):
+        y = x + cand
+        ok = real & (y >= lo) & (y <= hi) & (jnp.abs(cand) < best_d)
+        best = jnp.where(ok, y, best)
+        best_d = jnp.where(ok, jnp.abs(cand), best_d)
+    return best
+
+
 def regula_falsi(a: FloatArr, b: FloatArr, fa: FloatArr, fb: FloatArr) -> FloatArr:
     """The secant root on ``[a, b]``, or the midpoint where it is undefined."""
     den = fb - fa
@@ -98,17 +122,23 @@ def quartic_breakpoints(
     i2 = jnp.clip(i2, lo, hi)
     f_lo, f_i1, f_mid, f_i2, f_hi = (dcubic(x)[0] for x in (lo, i1, mid, i2, hi))
 
-    def root_in(a, b, fa, fb):
+    def root_in(a, b, fa, fb, flat):
+        # Start from the second-order Taylor model at the end ``flat`` where
+        # F'' = 0: exact when the critical point nearly coincides with an
+        # inflection point, where Newton alone creeps.
         change = (fa < 0) != (fb < 0)
-        x = clamped_newton(dcubic, regula_falsi(a, b, fa, fb), a, b, n_iter)
-        return jnp.where(change, x, a), change
+        f_flat = jnp.where(flat == a, fa, fb)
+        d3 = 6 * flat + 2 * b3  # (F'/4)'' at the flat end; (F'/4)' is 0 there
+        x = taylor2_step(flat, f_flat, jnp.zeros_like(f_flat), d3, a, b, regula_falsi(a, b, fa, fb))
+        x = clamped_newton(dcubic, x, a, b, n_iter)
+        return jnp.where(change, x, a)
 
-    m1, _ = root_in(lo, i1, f_lo, f_i1)
+    m1 = root_in(lo, i1, f_lo, f_i1, i1)
     # F' is monotone on [i1, i2], so at most one of its halves holds a root.
     left = (f_i1 < 0) != (f_mid < 0)
     a = jnp.where(left, i1, mid)
     b = jnp.where(left, mid, i2)
-    m2, _ = root_in(a, b, jnp.where(left, f_i1, f_mid), jnp.where(left, f_mid, f_i2))
+    m2 = root_in(a, b, jnp.where(left, f_i1, f_mid), jnp.where(left, f_mid, f_i2), jnp.where(left, i1, i2))
     m2 = jnp.maximum(m2, i1)
-    m3, _ = root_in(i2, hi, f_i2, f_hi)
+    m3 = root_in(i2, hi, f_i2, f_hi, i2)
     return m1, i1, m2, i2, m3

@@ -1,0 +1,7 @@
+"""``python -m data_synth``: see ``python -m data_synth --help``."""
+
+import sys
+
+from ._cli import main
+
+sys.exit(main())
