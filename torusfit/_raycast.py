@@ -1,0 +1,104 @@
+"""Batch ray queries on arrays larger than one call should hold: chunked, streamed."""
+
+from __future__ import annotations
+
+import collections
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._intersect import intersect
+from ._torus import Torus
+
+
+@jax.jit
+def _chunk(torus: Torus, o, d):
+    h = intersect(torus, o, d)
+    return h.t, h.hit, h.point, h.normal
+
+
+def raycast(
+    torus: Torus,
+    origins: np.ndarray,
+    directions: np.ndarray,
+    *,
+    chunk: int = 1 << 16,
+    dtype=None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """First hits of many rays, computed chunk by chunk into numpy arrays.
+
+    For batches too large to pass through one :func:`torusfit.intersect` call
+    (memory) or where throughput matters on CPU: every chunk has the same
+    shape, so there is one compilation; chunks are dispatched ahead while the
+    previous one is copied out, so both cores stay busy; peak memory beyond
+    the inputs and outputs is a few chunks.
+
+    Arguments:
+        torus: an unbatched :class:`Torus`.
+        origins, directions: ``(N, 3)`` arrays (numpy, memory-mapped or JAX).
+        chunk: rays per chunk.
+        dtype: working dtype (default: float32, or the inputs' float64 when
+            x64 is enabled).
+        progress: called as ``progress(done, total)`` after each chunk.
+
+    Returns:
+        ``dict(t=(N,), hit=(N,), point=(N, 3), normal=(N, 3))`` numpy arrays,
+        as :class:`torusfit.Hit` defines them.
+    """
+    origins = np.asarray(origins) if not hasattr(origins, "shape") else origins
+    directions = np.asarray(directions) if not hasattr(directions, "shape") else directions
+    if origins.ndim != 2 or origins.shape[-1] != 3:
+        raise ValueError(f"raycast: origins must have shape (N, 3), got {origins.shape}")
+    if directions.shape != origins.shape:
+        raise ValueError(
+            f"raycast: directions must match origins' shape {origins.shape}, got {directions.shape}"
+        )
+    if torus.batch_shape != ():
+        raise ValueError(f"raycast: expects one torus, got batch shape {torus.batch_shape}")
+    if chunk < 1:
+        raise ValueError(f"raycast: chunk must be positive, got {chunk}")
+    if dtype is None:
+        dtype = jnp.result_type(origins.dtype, directions.dtype, jnp.float32)
+        if not jnp.issubdtype(dtype, jnp.floating):
+            dtype = jnp.float32
+    dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
+    n = origins.shape[0]
+    out = dict(
+        t=np.empty(n, dtype),
+        hit=np.empty(n, bool),
+        point=np.empty((n, 3), dtype),
+        normal=np.empty((n, 3), dtype),
+    )
+    torus = jax.tree.map(lambda x: jnp.asarray(x, dtype), torus)
+
+    def launch(start):
+        stop = min(start + chunk, n)
+        o = np.asarray(origins[start:stop], dtype)
+        d = np.asarray(directions[start:stop], dtype)
+        if stop - start < chunk:  # pad the tail so every chunk has one shape
+            pad = chunk - (stop - start)
+            o = np.concatenate([o, np.zeros((pad, 3), dtype)])
+            d = np.concatenate([d, np.zeros((pad, 3), dtype)])
+        return start, stop, _chunk(torus, o, d)
+
+    def drain(s0, s1, res):
+        m = s1 - s0
+        for key, arr in zip(("t", "hit", "point", "normal"), res):
+            out[key][s0:s1] = np.asarray(arr)[:m]
+        if progress is not None:
+            progress(s1, n)
+
+    # Keep a few chunks in flight: JAX dispatches asynchronously, so the CPU
+    # computes the next chunks while this one is copied out.
+    pending = collections.deque()
+    for start in range(0, n, chunk):
+        pending.append(launch(start))
+        if len(pending) > 2:
+            drain(*pending.popleft())
+    while pending:
+        drain(*pending.popleft())
+    return out
