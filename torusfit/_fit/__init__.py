@@ -1,0 +1,1 @@
+"""The fitter: normals and the automatic start, residuals, solver glue and results."""

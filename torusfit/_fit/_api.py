@@ -1,0 +1,266 @@
+"""The fitting entry points: fit, fit_many, fit_scan, fit_points.
+
+These validate the input (before any tracing), build the automatic start and
+call the jittable :func:`torusfit._fit._solve.fit_core`.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._torus import Torus
+from ._init import initial_guess
+from ._normals import normals_from_depth, normals_from_points
+from ._residuals import LOSSES
+from ._result import FLAG_DEGENERATE_START, FitResult
+from ._solve import BACKENDS, MIN_VALID, SOLVERS, fit_core
+
+MODELS = ("circular", "elliptical")
+
+
+class FitWarning(UserWarning):
+    """A fit finished without converging (the result says why)."""
+
+
+def _check_options(model, loss, solver, backend, max_steps):
+    for name, value, allowed in (
+        ("model", model, MODELS),
+        ("loss", loss, LOSSES),
+        ("solver", solver, SOLVERS),
+        ("backend", backend, BACKENDS),
+    ):
+        if value not in allowed:
+            raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+    if backend == "jaxopt" and solver != "levenberg-marquardt":
+        raise ValueError("the jaxopt backend has only solver='levenberg-marquardt'")
+    if not (isinstance(max_steps, int) and max_steps > 0):
+        raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+
+
+def _dtype(*xs):
+    dt = jnp.result_type(*xs, jnp.float32)
+    return dt if jnp.issubdtype(dt, jnp.floating) else jnp.result_type(float)
+
+
+def _rays(origins, directions, depth):
+    depth = jnp.asarray(depth)
+    dt = _dtype(origins, directions, depth)
+    depth = depth.astype(dt)
+    o, d = jnp.asarray(origins, dt), jnp.asarray(directions, dt)
+    for name, x in (("origins", o), ("directions", d)):
+        if x.shape[-1:] != (3,):
+            raise ValueError(f"fit: {name} must have shape (..., 3), got {x.shape}")
+        try:
+            shape = jnp.broadcast_shapes(x.shape, depth.shape + (3,))
+        except ValueError:
+            shape = None
+        if shape != depth.shape + (3,):
+            raise ValueError(
+                f"fit: {name} of shape {x.shape} do not match depth of shape {depth.shape} "
+                f"(expected {depth.shape + (3,)})"
+            )
+    o = jnp.broadcast_to(o, depth.shape + (3,))
+    d = jnp.broadcast_to(d, depth.shape + (3,))
+    return o, d, depth
+
+
+def _valid(o, d, depth, what="depth"):
+    valid = (
+        jnp.isfinite(depth)
+        & (depth > 0)
+        & jnp.all(jnp.isfinite(o), -1)
+        & jnp.all(jnp.isfinite(d), -1)
+        & (jnp.sum(d * d, -1) > 0)
+    )
+    n = int(jnp.sum(valid))
+    if n == 0:
+        raise ValueError(f"fit: no valid {what} (all NaN, non-positive or with bad rays)")
+    if n < MIN_VALID:
+        raise ValueError(f"fit: only {n} valid {what} values; at least {MIN_VALID} are needed")
+    return valid
+
+
+def _start(points, normals, nvalid, model, key, init):
+    if init is not None:
+        if not isinstance(init, Torus):
+            raise ValueError(f"fit: init must be a torusfit.Torus, got {type(init).__name__}")
+        if init.batch_shape != () or init.is_segment:
+            raise ValueError("fit: init must be a single, full torus")
+        r2 = init.r2 if model == "elliptical" else init.r1
+        return Torus(init.center, init.axis, init.R, init.r1, r2), jnp.asarray(False)
+    guess, info = initial_guess(points, normals, nvalid, model=model, key=key)
+    return guess, info.degenerate
+
+
+def _finish(result: FitResult, degenerate, start_time, shape) -> FitResult:
+    flags = result.flags | jnp.where(degenerate, FLAG_DEGENERATE_START, 0)
+    result = eqx.tree_at(
+        lambda r: (r.flags, r.converged, r.seconds, r.inliers),
+        result,
+        (
+            flags,
+            result.converged & ~degenerate,
+            jnp.asarray(time.perf_counter() - start_time, result.seconds.dtype),
+            result.inliers.reshape(shape),
+        ),
+    )
+    if not bool(result.converged):
+        warnings.warn(f"torusfit fit did not converge: {result.message}", FitWarning, stacklevel=3)
+    return result
+
+
+def fit(
+    origins,
+    directions,
+    depth,
+    *,
+    model: str = "circular",
+    init: Torus | None = None,
+    loss: str = "huber",
+    loss_scale: float | None = None,
+    solver: str = "levenberg-marquardt",
+    backend: str = "optimistix",
+    max_steps: int = 100,
+    key=None,
+) -> FitResult:
+    """Fit a torus to depth measurements along rays.
+
+    Arguments:
+        origins, directions: ray origins and directions, as ``Camera.rays()``
+            gives them (``o + depth * d`` is the measured point). Shapes
+            ``(H, W, 3)`` (one image: normals for the automatic start come
+            from image neighbours), ``(V, H, W, 3)`` (V views of the same
+            torus) or ``(N, 3)`` (flat: normals from nearest neighbours);
+            they broadcast against ``depth[..., None]``.
+        depth: ``(H, W)``, ``(V, H, W)`` or ``(N,)``; NaN (or <= 0) where the
+            sensor gave no return.
+        model: ``"circular"`` (7 parameters) or ``"elliptical"`` (8: ``r1``
+            radial, ``r2`` axial).
+        init: a starting :class:`Torus`; ``None`` finds one automatically.
+        loss: ``"huber"`` (default), ``"cauchy"`` or ``"linear"``.
+        loss_scale: where the loss turns robust, in depth units; ``None``
+            estimates it from the residuals (MAD).
+        solver: ``"levenberg-marquardt"``, ``"dogleg"`` or ``"gauss-newton"``
+            (optimistix).
+        backend: ``"optimistix"`` or ``"jaxopt"`` (Levenberg-Marquardt only;
+            jaxopt is unmaintained).
+        max_steps: solver steps per stage.
+        key: a ``jax.random`` key (subsamples of the start and of the coarse
+            stage); default ``jax.random.key(0)``: results are reproducible.
+
+    Returns:
+        A :class:`FitResult`, in the units of the input. If the fit does not
+        converge (``result.converged`` False, with the reason in
+        ``result.message``) a :class:`FitWarning` is issued too.
+
+    Raises:
+        ValueError: bad options, mismatched shapes, all-NaN depth or fewer
+            than 50 valid values (checked before any tracing).
+    """
+    start_time = time.perf_counter()
+    _check_options(model, loss, solver, backend, max_steps)
+    o, d, depth = _rays(origins, directions, depth)
+    valid = _valid(o, d, depth)
+    key = jax.random.key(0) if key is None else key
+    k_init, k_fit = jax.random.split(key)
+    if depth.ndim >= 2:
+        points, normals, nvalid = normals_from_depth(o, d, jnp.where(valid, depth, jnp.nan))
+        nvalid = nvalid & valid
+    else:
+        points = o + depth[:, None] * d
+        normals, nvalid = normals_from_points(np.asarray(jnp.where(valid[:, None], points, jnp.nan)))
+        normals, nvalid = jnp.asarray(normals, depth.dtype), jnp.asarray(nvalid) & valid
+    start, degenerate = _start(points, normals, nvalid, model, k_init, init)
+    start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
+    flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
+    result = fit_core(
+        flat, valid.reshape(-1), start, k_fit, loss_scale,
+        kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
+    )
+    return _finish(result, degenerate, start_time, depth.shape)
+
+
+def fit_points(
+    points,
+    normals=None,
+    *,
+    model: str = "circular",
+    init: Torus | None = None,
+    loss: str = "huber",
+    loss_scale: float | None = None,
+    solver: str = "levenberg-marquardt",
+    backend: str = "optimistix",
+    max_steps: int = 100,
+    key=None,
+) -> FitResult:
+    """Fit a torus to a point cloud (laser scanners) by the geometric
+    point-to-surface distance: exact for circular tori, the point-to-ellipse
+    distance in the meridian plane for elliptical ones.
+
+    Arguments:
+        points: ``(N, 3)``; non-finite rows are ignored.
+        normals: ``(N, 3)`` or ``None`` (estimated from nearest neighbours).
+        Other arguments as :func:`fit`; ``loss_scale`` is in length units.
+
+    Returns:
+        A :class:`FitResult`; the axis sign is the one whose largest
+        component is positive (there is no camera to face).
+    """
+    start_time = time.perf_counter()
+    _check_options(model, loss, solver, backend, max_steps)
+    pts = jnp.asarray(points)
+    pts = pts.astype(_dtype(pts))
+    if pts.ndim != 2 or pts.shape[-1] != 3:
+        raise ValueError(f"fit_points: points must have shape (N, 3), got {pts.shape}")
+    valid = jnp.all(jnp.isfinite(pts), -1)
+    n = int(jnp.sum(valid))
+    if n < MIN_VALID:
+        raise ValueError(f"fit_points: only {n} finite points; at least {MIN_VALID} are needed")
+    if normals is None:
+        nrm, nvalid = normals_from_points(np.asarray(pts))
+        nrm, nvalid = jnp.asarray(nrm, pts.dtype), jnp.asarray(nvalid) & valid
+    else:
+        nrm = jnp.asarray(normals, pts.dtype)
+        if nrm.shape != pts.shape:
+            raise ValueError(f"fit_points: normals of shape {nrm.shape} do not match points {pts.shape}")
+        nvalid = valid & jnp.all(jnp.isfinite(nrm), -1)
+    key = jax.random.key(0) if key is None else key
+    k_init, k_fit = jax.random.split(key)
+    start, degenerate = _start(pts, nrm, nvalid, model, k_init, init)
+    start = jax.tree.map(lambda x: jnp.asarray(x, pts.dtype), start)
+    result = fit_core(
+        (jnp.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale,
+        kind="points", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
+    )
+    return _finish(result, degenerate, start_time, valid.shape)
+
+
+def fit_scan(scan, **kwargs) -> FitResult:
+    """Fit a loaded scan (:func:`torusfit.io.load_scan`): its rays and depth,
+    z-depth or range as the file says. Keyword arguments as :func:`fit`."""
+    o, d = scan.rays()
+    return fit(o, d, jnp.asarray(scan.depth), **kwargs)
+
+
+def fit_many(origins, directions, depth, **kwargs) -> list[FitResult]:
+    """Fit several separate scans (the leading axis of each argument), one
+    :class:`FitResult` each. For one compiled, vmapped call over many scans
+    use ``jax.vmap`` over :func:`torusfit.fit_core` with starts from
+    :func:`torusfit.initial_guess`."""
+    depth = np.asarray(depth)
+    n = depth.shape[0]
+    o = np.broadcast_to(np.asarray(origins), depth.shape + (3,))
+    d = np.broadcast_to(np.asarray(directions), depth.shape + (3,))
+    results = []
+    for i in range(n):
+        try:
+            results.append(fit(o[i], d[i], depth[i], **kwargs))
+        except ValueError as err:
+            raise ValueError(f"fit_many: scan {i}: {err}") from err
+    return results

@@ -1,0 +1,128 @@
+"""Residuals of a torus against measurements, and robust losses.
+
+The measurement model of a depth sensor is depth along the ray, so the depth
+residual is ``t_model(ray) - t_measured`` through :func:`torusfit.intersect`
+and its implicit derivatives. A ray that misses the current model gets the
+smooth continuation ``(t_closest - t_measured) + gap / |d|``: ``t_closest``
+is where the ray comes closest to the surface (the minimum of the implicit
+function along it) and ``gap`` the signed distance from there to the surface;
+at tangency ``gap = 0`` and ``t_closest = t_hit``, so the two pieces join and
+early iterates keep their data. No NaN reaches the solver: invalid rays and
+degenerate lanes give a zero residual with zero derivatives.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from .._distance import signed_distance
+from .._intersect import intersect
+from .._torus import Torus
+
+LOSSES = ("huber", "cauchy", "linear")
+
+
+def _implicit_along(torus: Torus, o, d, t):
+    """``(rho - R)^2 / r1^2 + y^2 / r2^2`` at ``o + t d`` (1 on the surface)."""
+    A = torus.axis / jnp.linalg.norm(torus.axis)
+    P = o - torus.center + t[..., None] * d
+    y = P @ A
+    Dp = P - y[..., None] * A
+    rho2 = jnp.sum(Dp * Dp, -1)
+    rho = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1))
+    return (rho - torus.R) ** 2 / torus.r1**2 + (y / torus.r2) ** 2
+
+
+def _closest_approach(torus: Torus, o, d, t0, n_steps: int = 4):
+    """``t`` of the minimum of the implicit function along the ray near ``t0``
+    (Newton on its derivative, steps limited to the torus size)."""
+    size = (torus.R + jnp.maximum(torus.r1, torus.r2)) / jnp.linalg.norm(d, axis=-1)
+    t = t0
+    for _ in range(n_steps):
+        def f(tt):
+            return _implicit_along(torus, o, d, tt)
+
+        g1 = jax.jvp(f, (t,), (jnp.ones_like(t),))[1]
+        g2 = jax.jvp(lambda tt: jax.jvp(f, (tt,), (jnp.ones_like(tt),))[1], (t,), (jnp.ones_like(t),))[1]
+        ok = g2 > 0
+        step = jnp.where(ok, -g1 / jnp.where(ok, g2, 1), 0)
+        t = t + jnp.clip(step, -size, size)
+    return t
+
+
+def depth_residuals(
+    torus: Torus,
+    origins: Float[Array, "N 3"],
+    directions: Float[Array, "N 3"],
+    depth: Float[Array, " N"],
+    valid: Bool[Array, " N"],
+) -> Float[Array, " N"]:
+    """``t_model - depth`` per ray, continued smoothly across misses (see the
+    module docstring); zero where ``valid`` is False."""
+    t_safe = jnp.where(valid, depth, 1)
+    o = jnp.where(valid[:, None], origins, 0)
+    d = jnp.where(valid[:, None], directions, 1)
+    h = intersect(torus, o, d)
+    hit_res = jnp.where(h.hit, h.t, t_safe) - t_safe
+    t_c = _closest_approach(torus, o, d, t_safe)
+    p_c = o + t_c[:, None] * d
+    gap = signed_distance(torus, p_c) / jnp.linalg.norm(d, axis=-1)
+    miss_res = (t_c - t_safe) + gap
+    r = jnp.where(h.hit, hit_res, miss_res)
+    return jnp.where(valid & jnp.isfinite(r), r, 0)
+
+
+def point_residuals(
+    torus: Torus, points: Float[Array, "N 3"], valid: Bool[Array, " N"]
+) -> Float[Array, " N"]:
+    """Signed geometric distance of each point to the surface; zero where invalid."""
+    p = jnp.where(valid[:, None], points, 0)
+    r = signed_distance(torus, p)
+    return jnp.where(valid & jnp.isfinite(r), r, 0)
+
+
+def robust(r: Float[Array, " N"], loss: str, scale) -> Float[Array, " N"]:
+    """Residuals transformed so that their half sum of squares is the robust
+    cost: ``sign(r) s sqrt(2 rho(r / s))``.
+
+    This is the re-weighting of iteratively reweighted least squares folded
+    into the residual (Triggs et al., "Bundle adjustment", 2000, sec. 3.3):
+    the minimiser is that of ``sum rho``, and Gauss-Newton steps on it are
+    weighted steps. ``rho`` is Huber's (quadratic below ``s``, linear above)
+    or Cauchy's (``log(1 + x^2) / 2``).
+    """
+    if loss == "linear":
+        return r
+    x = r / scale
+    ax = jnp.abs(x)
+    if loss == "huber":
+        two_rho = jnp.where(ax <= 1, x * x, 2 * ax - 1)
+    elif loss == "cauchy":
+        two_rho = jnp.log1p(x * x)
+    else:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    # sqrt(two_rho) ~ |x| near 0: keep the derivative finite there.
+    small = ax < 1e-4
+    root = jnp.sqrt(jnp.where(small, 1, two_rho))
+    return scale * jnp.where(small, x, jnp.sign(x) * root)
+
+
+def robust_weights(r: Float[Array, " N"], loss: str, scale) -> Float[Array, " N"]:
+    """IRLS weights ``rho'(r) / r`` (1 for the linear loss)."""
+    if loss == "linear":
+        return jnp.ones_like(r)
+    x = jnp.abs(r / scale)
+    if loss == "huber":
+        return jnp.where(x <= 1, 1, 1 / jnp.maximum(x, 1))
+    return 1 / (1 + x * x)
+
+
+def mad_scale(r: Float[Array, " N"], valid: Bool[Array, " N"]):
+    """Robust standard deviation ``1.4826 * median |r|`` over the valid entries."""
+    a = jnp.where(valid, jnp.abs(r), jnp.inf)
+    n = jnp.sum(valid)
+    s = jnp.sort(a)
+    med = jnp.where(n > 0, s[jnp.maximum((n - 1) // 2, 0)], 0)
+    return 1.4826 * med

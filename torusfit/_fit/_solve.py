@@ -1,0 +1,219 @@
+"""The jittable fitting core: robust least squares from a start, then uncertainty.
+
+Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
+
+1. Coarse: a robust solve on a fixed random subsample of the valid
+   measurements, with the noise scale from the start's residuals (MAD).
+2. Fine: the axis basis is re-centred at the coarse solution, the scale is
+   re-estimated from its residuals, and the solve is repeated on all
+   measurements.
+3. Uncertainty: the exact Jacobian of the raw residuals over the inliers at
+   the solution, in the reporting basis (see :class:`FitResult`).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+
+from .._torus import Torus
+from . import _params
+from ._residuals import depth_residuals, mad_scale, point_residuals, robust
+from ._result import (
+    FLAG_FEW_INLIERS,
+    FLAG_ILL_CONDITIONED,
+    FLAG_NOT_FINITE,
+    FLAG_TOO_FEW,
+    FitResult,
+)
+
+SOLVERS = ("levenberg-marquardt", "dogleg", "gauss-newton")
+BACKENDS = ("optimistix", "jaxopt")
+MIN_VALID = 50
+# Huber's and Cauchy's tuning constants (95% efficiency at the normal).
+_TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
+
+
+def _tolerances(dtype):
+    return (1e-5, 1e-7) if jnp.finfo(dtype).bits <= 32 else (1e-9, 1e-12)
+
+
+def _solver(name: str, dtype):
+    rtol, atol = _tolerances(dtype)
+    if name == "levenberg-marquardt":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    if name == "dogleg":
+        return optx.Dogleg(rtol=rtol, atol=atol)
+    if name == "gauss-newton":
+        return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.QR())
+    raise ValueError(f"solver must be one of {SOLVERS}, got {name!r}")
+
+
+def _residual_fn(kind: str):
+    return depth_residuals if kind == "depth" else point_residuals
+
+
+def _solve(theta0, axis0, data, mask, delta, *, kind, elliptical, loss, solver, backend, max_steps):
+    """One robust least-squares solve; returns ``(theta, status, steps)``."""
+    resid = _residual_fn(kind)
+
+    def fn(theta, args):
+        data, mask, delta = args
+        torus = _params.from_theta(theta, axis0, elliptical)
+        return robust(resid(torus, *data, mask), loss, delta)
+
+    args = (data, mask, delta)
+    if backend == "jaxopt":
+        from ._jaxopt import least_squares
+
+        theta, ok, steps = least_squares(fn, theta0, args, max_steps=max_steps)
+        status = jnp.where(ok, optx.RESULTS.successful._value, optx.RESULTS.max_steps_reached._value)
+        return theta, status, steps
+    sol = optx.least_squares(
+        fn, _solver(solver, theta0.dtype), theta0, args, max_steps=max_steps, throw=False
+    )
+    return sol.value, sol.result._value, sol.stats["num_steps"]
+
+
+def _subsample(valid, key, n):
+    """Indices of ``n`` measurements, valid ones first, in random order."""
+    u = jax.random.uniform(key, valid.shape)
+    order = jnp.argsort(jnp.where(valid, u, 2.0))
+    return order[:n]
+
+
+def _canonical_sign(torus: Torus, toward) -> Torus:
+    """``A`` or ``-A``, whichever points towards ``toward`` (or, with
+    ``toward=None``, has a positive largest-magnitude component)."""
+    if toward is None:
+        flip = torus.axis[jnp.argmax(jnp.abs(torus.axis))] < 0
+    else:
+        flip = jnp.dot(torus.axis, toward - torus.center) < 0
+    axis = jnp.where(flip, -torus.axis, torus.axis)
+    return Torus(torus.center, axis, torus.R, torus.r1, torus.r2)
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("kind", "model", "loss", "solver", "backend", "max_steps", "n_coarse"),
+)
+def fit_core(
+    data: tuple,
+    valid,
+    init: Torus,
+    key,
+    loss_scale=None,
+    *,
+    kind: str = "depth",
+    model: str = "circular",
+    loss: str = "huber",
+    solver: str = "levenberg-marquardt",
+    backend: str = "optimistix",
+    max_steps: int = 100,
+    n_coarse: int = 4096,
+) -> FitResult:
+    """Fit a torus to flat measurements, starting from ``init``.
+
+    Arguments:
+        data: ``(origins (N, 3), directions (N, 3), depth (N,))`` for
+            ``kind="depth"``, or ``(points (N, 3),)`` for ``kind="points"``.
+        valid: ``(N,)`` which measurements to use.
+        init: the starting torus.
+        key: a ``jax.random`` key for the coarse subsample.
+        loss_scale: where the robust loss turns from quadratic to robust, in
+            residual units; ``None`` estimates it (MAD of the residuals).
+        kind, model, loss, solver, backend, max_steps: as :func:`torusfit.fit`.
+        n_coarse: size of the coarse stage's subsample.
+
+    Returns:
+        A :class:`FitResult` (``inliers`` of shape ``(N,)``, ``seconds`` NaN).
+        Never raises on data: too few valid measurements or a failed solve
+        give ``converged=False`` and a message.
+    """
+    elliptical = model == "elliptical"
+    dtype = init.center.dtype
+    n = valid.shape[0]
+    n_valid = jnp.sum(valid)
+    resid = _residual_fn(kind)
+
+    def scale_of(torus, data, mask):
+        if loss_scale is not None:
+            return jnp.asarray(loss_scale, dtype)
+        sigma = mad_scale(resid(torus, *data, mask), mask)
+        floor = 1e-7 * (torus.R + torus.r1)
+        return _TUNING[loss] * jnp.maximum(sigma, floor)
+
+    solve = functools.partial(
+        _solve, kind=kind, elliptical=elliptical, loss=loss, solver=solver, backend=backend,
+        max_steps=max_steps,
+    )
+
+    # 1. Coarse, on a subsample.
+    idx = _subsample(valid, key, min(n, n_coarse))
+    sub = tuple(x[idx] for x in data)
+    sub_valid = valid[idx]
+    theta0 = _params.to_theta(init, elliptical)
+    theta1, _, steps1 = solve(theta0, init.axis, sub, sub_valid, scale_of(init, sub, sub_valid))
+    coarse = _params.from_theta(theta1, init.axis, elliptical)
+
+    # 2. Fine, on everything, re-centred and re-scaled.
+    delta = scale_of(coarse, data, valid)
+    theta2, status, steps2 = solve(
+        _params.to_theta(coarse, elliptical), coarse.axis, data, valid, delta
+    )
+    torus = _params.from_theta(theta2, coarse.axis, elliptical)
+    first = data[0][jnp.argmax(valid)]  # a ray origin (or point) of the first measurement
+    torus = _canonical_sign(torus, first if kind == "depth" else None)
+
+    # 3. Inliers, noise scale, covariance in the reporting basis.
+    r = resid(torus, *data, valid)
+    sigma_mad = mad_scale(r, valid)
+    inliers = valid & (jnp.abs(r) <= 3 * jnp.maximum(sigma_mad, 1e-7 * (torus.R + torus.r1)))
+    if loss == "linear":
+        inliers = valid
+    n_in = jnp.sum(inliers)
+    p = _params.n_params(elliptical)
+    var = jnp.sum(jnp.where(inliers, r * r, 0)) / jnp.maximum(n_in - p, 1)
+    rep0 = _params.report_vector(torus, elliptical)
+
+    def report_resid(q):
+        return resid(_params.from_report(q, torus.axis, elliptical), *data, inliers)
+
+    J = jax.jacfwd(report_resid)(rep0)
+    JtJ = J.T @ J
+    # Scale columns before inverting: centre in metres, angles in radians.
+    d = jnp.sqrt(jnp.maximum(jnp.diag(JtJ), jnp.finfo(dtype).tiny))
+    M = JtJ / d[:, None] / d[None, :]
+    evals = jnp.linalg.eigvalsh(M)
+    cond_ok = evals[0] > 1e3 * jnp.finfo(dtype).eps * evals[-1]
+    cov = var * jnp.linalg.inv(M) / d[:, None] / d[None, :]
+    stderr = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0))
+
+    flags = jnp.asarray(0, jnp.int32)
+    flags |= jnp.where(n_valid < MIN_VALID, FLAG_TOO_FEW, 0)
+    rel = stderr[5:] / jnp.abs(rep0[5:])
+    ill = ~cond_ok | jnp.any(rel > 0.25) | jnp.any(stderr[:3] > 0.5 * torus.R)
+    flags |= jnp.where(ill, FLAG_ILL_CONDITIONED, 0)
+    flags |= jnp.where(n_in < 0.5 * n_valid, FLAG_FEW_INLIERS, 0)
+    finite = jnp.all(jnp.isfinite(theta2)) & jnp.all(jnp.isfinite(cov))
+    flags |= jnp.where(finite, 0, FLAG_NOT_FINITE)
+    converged = (status == optx.RESULTS.successful._value) & (flags == 0)
+    rms = jnp.sqrt(jnp.sum(jnp.where(inliers, r * r, 0)) / jnp.maximum(n_in, 1))
+    return FitResult(
+        torus=torus,
+        covariance=cov,
+        stderr=stderr,
+        converged=converged,
+        status=jnp.asarray(status, jnp.int32),
+        flags=flags,
+        iterations=jnp.asarray(steps1 + steps2, jnp.int32),
+        rms=rms,
+        scale=jnp.sqrt(var),
+        inliers=inliers,
+        seconds=jnp.asarray(jnp.nan, dtype),
+        model=model,
+    )
