@@ -24,30 +24,52 @@ from .._torus import Torus
 LOSSES = ("huber", "cauchy", "linear")
 
 
-def _implicit_along(torus: Torus, o, d, t):
-    """``(rho - R)^2 / r1^2 + y^2 / r2^2`` at ``o + t d`` (1 on the surface)."""
+def _radial_gap(torus: Torus, p):
+    """Distance from ``p`` to the surface along the meridian ray from the
+    tube's centre circle: ``|(rho - R, y)| (1 - 1 / sqrt(q))``, ``q`` the
+    normalised implicit value. Exact for circular sections, a close and
+    cheap stand-in for elliptical ones; zero exactly on the surface."""
     A = torus.axis / jnp.linalg.norm(torus.axis)
-    P = o - torus.center + t[..., None] * d
+    P = p - torus.center
     y = P @ A
     Dp = P - y[..., None] * A
     rho2 = jnp.sum(Dp * Dp, -1)
     rho = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1))
-    return (rho - torus.R) ** 2 / torus.r1**2 + (y / torus.r2) ** 2
+    a, b = rho - torus.R, y
+    n2 = a * a + b * b
+    pos = n2 > 0
+    n = jnp.sqrt(jnp.where(pos, n2, 1))
+    q = (a / torus.r1) ** 2 + (b / torus.r2) ** 2
+    return jnp.where(pos, n * (1 - jax.lax.rsqrt(jnp.where(pos, q, 1))), -torus.r1)
 
 
-def _closest_approach(torus: Torus, o, d, t0, n_steps: int = 4):
-    """``t`` of the minimum of the implicit function along the ray near ``t0``
-    (Newton on its derivative, steps limited to the torus size)."""
-    size = (torus.R + jnp.maximum(torus.r1, torus.r2)) / jnp.linalg.norm(d, axis=-1)
+def _closest_approach(torus: Torus, o, d, t0, n_steps: int = 3):
+    """``t`` of the minimum of ``q = (rho - R)^2 / r1^2 + y^2 / r2^2`` along
+    the ray near ``t0``: Newton on ``q'`` with closed-form ``q'`` and ``q''``,
+    steps limited to the torus size."""
+    A = torus.axis / jnp.linalg.norm(torus.axis)
+    Q = o - torus.center
+    v = d @ A
+    dp = d - v[..., None] * A
+    a = jnp.sum(dp * dp, -1)
+    size = (torus.R + jnp.maximum(torus.r1, torus.r2)) * jax.lax.rsqrt(jnp.sum(d * d, -1))
+    k1, k2 = 1 / torus.r1**2, 1 / torus.r2**2
     t = t0
     for _ in range(n_steps):
-        def f(tt):
-            return _implicit_along(torus, o, d, tt)
-
-        g1 = jax.jvp(f, (t,), (jnp.ones_like(t),))[1]
-        g2 = jax.jvp(lambda tt: jax.jvp(f, (tt,), (jnp.ones_like(tt),))[1], (t,), (jnp.ones_like(t),))[1]
-        ok = g2 > 0
-        step = jnp.where(ok, -g1 / jnp.where(ok, g2, 1), 0)
+        P = Q + t[..., None] * d
+        y = P @ A
+        Pp = P - y[..., None] * A
+        rho2 = jnp.sum(Pp * Pp, -1)
+        pos = rho2 > 0
+        inv_rho = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, rho2, 1)), 0)
+        rho = rho2 * inv_rho
+        drho = jnp.sum(Pp * dp, -1) * inv_rho
+        d2rho = (a - drho * drho) * inv_rho
+        w = rho - torus.R
+        q1 = 2 * (k1 * w * drho + k2 * y * v)
+        q2 = 2 * (k1 * (drho * drho + w * d2rho) + k2 * v * v)
+        ok = q2 > 0
+        step = jnp.where(ok, -q1 / jnp.where(ok, q2, 1), 0)
         t = t + jnp.clip(step, -size, size)
     return t
 
@@ -68,7 +90,7 @@ def depth_residuals(
     hit_res = jnp.where(h.hit, h.t, t_safe) - t_safe
     t_c = _closest_approach(torus, o, d, t_safe)
     p_c = o + t_c[:, None] * d
-    gap = signed_distance(torus, p_c) / jnp.linalg.norm(d, axis=-1)
+    gap = _radial_gap(torus, p_c) / jnp.linalg.norm(d, axis=-1)
     miss_res = (t_c - t_safe) + gap
     r = jnp.where(h.hit, hit_res, miss_res)
     return jnp.where(valid & jnp.isfinite(r), r, 0)

@@ -2,11 +2,11 @@
 
 Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
 
-1. Coarse: a robust solve on a fixed random subsample of the valid
-   measurements, with the noise scale from the start's residuals (MAD).
-2. Fine: the axis basis is re-centred at the coarse solution, the scale is
-   re-estimated from its residuals, and the solve is repeated on all
-   measurements.
+1. A robust solve from the start, with the noise scale from the start's
+   residuals (MAD).
+2. The same solve again with the axis basis re-centred at that solution and
+   the scale re-estimated from its residuals (one ``fori_loop`` over the two
+   passes, so the solver is compiled once).
 3. Uncertainty: the exact Jacobian of the raw residuals over the inliers at
    the solution, in the reporting basis (see :class:`FitResult`).
 """
@@ -79,13 +79,6 @@ def _solve(theta0, axis0, data, mask, delta, *, kind, elliptical, loss, solver, 
     return sol.value, sol.result._value, sol.stats["num_steps"]
 
 
-def _subsample(valid, key, n):
-    """Indices of ``n`` measurements, valid ones first, in random order."""
-    u = jax.random.uniform(key, valid.shape)
-    order = jnp.argsort(jnp.where(valid, u, 2.0))
-    return order[:n]
-
-
 def _canonical_sign(torus: Torus, toward) -> Torus:
     """``A`` or ``-A``, whichever points towards ``toward`` (or, with
     ``toward=None``, has a positive largest-magnitude component)."""
@@ -99,7 +92,7 @@ def _canonical_sign(torus: Torus, toward) -> Torus:
 
 @functools.partial(
     jax.jit,
-    static_argnames=("kind", "model", "loss", "solver", "backend", "max_steps", "n_coarse"),
+    static_argnames=("kind", "model", "loss", "solver", "backend", "max_steps"),
 )
 def fit_core(
     data: tuple,
@@ -114,7 +107,6 @@ def fit_core(
     solver: str = "levenberg-marquardt",
     backend: str = "optimistix",
     max_steps: int = 100,
-    n_coarse: int = 4096,
 ) -> FitResult:
     """Fit a torus to flat measurements, starting from ``init``.
 
@@ -123,11 +115,11 @@ def fit_core(
             ``kind="depth"``, or ``(points (N, 3),)`` for ``kind="points"``.
         valid: ``(N,)`` which measurements to use.
         init: the starting torus.
-        key: a ``jax.random`` key for the coarse subsample.
+        key: a ``jax.random`` key (reserved for randomised stages; the
+            current stages are deterministic).
         loss_scale: where the robust loss turns from quadratic to robust, in
             residual units; ``None`` estimates it (MAD of the residuals).
         kind, model, loss, solver, backend, max_steps: as :func:`torusfit.fit`.
-        n_coarse: size of the coarse stage's subsample.
 
     Returns:
         A :class:`FitResult` (``inliers`` of shape ``(N,)``, ``seconds`` NaN).
@@ -136,7 +128,6 @@ def fit_core(
     """
     elliptical = model == "elliptical"
     dtype = init.center.dtype
-    n = valid.shape[0]
     n_valid = jnp.sum(valid)
     resid = _residual_fn(kind)
 
@@ -152,20 +143,20 @@ def fit_core(
         max_steps=max_steps,
     )
 
-    # 1. Coarse, on a subsample.
-    idx = _subsample(valid, key, min(n, n_coarse))
-    sub = tuple(x[idx] for x in data)
-    sub_valid = valid[idx]
-    theta0 = _params.to_theta(init, elliptical)
-    theta1, _, steps1 = solve(theta0, init.axis, sub, sub_valid, scale_of(init, sub, sub_valid))
-    coarse = _params.from_theta(theta1, init.axis, elliptical)
+    # 1-2. Two passes of one robust solve (traced and compiled once): the
+    # first from the start, with the noise scale of the start's residuals;
+    # the second with the axis basis re-centred at the first's solution and
+    # the scale re-estimated there.
+    def one_pass(_, carry):
+        current, _, steps = carry
+        delta = scale_of(current, data, valid)
+        theta, status, k = solve(_params.to_theta(current, elliptical), current.axis, data, valid, delta)
+        new = _params.from_theta(theta, current.axis, elliptical)
+        return new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32)
 
-    # 2. Fine, on everything, re-centred and re-scaled.
-    delta = scale_of(coarse, data, valid)
-    theta2, status, steps2 = solve(
-        _params.to_theta(coarse, elliptical), coarse.axis, data, valid, delta
-    )
-    torus = _params.from_theta(theta2, coarse.axis, elliptical)
+    start = _params.from_theta(_params.to_theta(init, elliptical), init.axis, elliptical)
+    carry = (start, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
+    torus, status, steps = jax.lax.fori_loop(0, 2, one_pass, carry)
     first = data[0][jnp.argmax(valid)]  # a ray origin (or point) of the first measurement
     torus = _canonical_sign(torus, first if kind == "depth" else None)
 
@@ -199,7 +190,7 @@ def fit_core(
     ill = ~cond_ok | jnp.any(rel > 0.25) | jnp.any(stderr[:3] > 0.5 * torus.R)
     flags |= jnp.where(ill, FLAG_ILL_CONDITIONED, 0)
     flags |= jnp.where(n_in < 0.5 * n_valid, FLAG_FEW_INLIERS, 0)
-    finite = jnp.all(jnp.isfinite(theta2)) & jnp.all(jnp.isfinite(cov))
+    finite = jnp.all(jnp.isfinite(rep0)) & jnp.all(jnp.isfinite(cov))
     flags |= jnp.where(finite, 0, FLAG_NOT_FINITE)
     converged = (status == optx.RESULTS.successful._value) & (flags == 0)
     rms = jnp.sqrt(jnp.sum(jnp.where(inliers, r * r, 0)) / jnp.maximum(n_in, 1))
@@ -210,7 +201,7 @@ def fit_core(
         converged=converged,
         status=jnp.asarray(status, jnp.int32),
         flags=flags,
-        iterations=jnp.asarray(steps1 + steps2, jnp.int32),
+        iterations=steps,
         rms=rms,
         scale=jnp.sqrt(var),
         inliers=inliers,
