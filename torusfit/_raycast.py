@@ -25,9 +25,10 @@ def raycast(
     origins: np.ndarray,
     directions: np.ndarray,
     *,
-    chunk: int = 1 << 16,
+    chunk: int = 1 << 14,
     dtype=None,
     progress: Callable[[int, int], None] | None = None,
+    out: dict[str, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """First hits of many rays, computed chunk by chunk into numpy arrays.
 
@@ -44,6 +45,10 @@ def raycast(
         dtype: working dtype (default: float32, or the inputs' float64 when
             x64 is enabled).
         progress: called as ``progress(done, total)`` after each chunk.
+        out: preallocated outputs to fill (e.g. ``np.lib.format.open_memmap``
+            files for batches larger than memory): a dict with any of the
+            keys ``t``, ``hit``, ``point``, ``normal``; missing keys are
+            allocated.
 
     Returns:
         ``dict(t=(N,), hit=(N,), point=(N, 3), normal=(N, 3))`` numpy arrays,
@@ -67,12 +72,13 @@ def raycast(
             dtype = jnp.float32
     dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
     n = origins.shape[0]
-    out = dict(
-        t=np.empty(n, dtype),
-        hit=np.empty(n, bool),
-        point=np.empty((n, 3), dtype),
-        normal=np.empty((n, 3), dtype),
-    )
+    shapes = dict(t=((n,), dtype), hit=((n,), bool), point=((n, 3), dtype), normal=((n, 3), dtype))
+    out = {} if out is None else dict(out)
+    for key, (shape, dt) in shapes.items():
+        if key not in out:
+            out[key] = np.empty(shape, dt)
+        elif out[key].shape != shape:
+            raise ValueError(f"raycast: out[{key!r}] must have shape {shape}, got {out[key].shape}")
     torus = jax.tree.map(lambda x: jnp.asarray(x, dtype), torus)
 
     def launch(start):
