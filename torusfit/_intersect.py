@@ -218,6 +218,10 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     def to_t(x):
         return (l0 + x * R) / dn_safe
 
+    # A root polished to within rounding above t_max is the hit at t_max: it
+    # is kept and clamped, so that t <= t_max stays inclusive.
+    t_max_pad = t_max + 8 * eps * (jnp.abs(t_max) + jnp.abs(l0) / dn_safe)
+
     if segment is None:
         # Polish only the first piece whose ends differ in sign.
         # Pieces alternate: [lo, m1], [m1, i1], [i1, m2], ... so the critical
@@ -232,10 +236,11 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
             found = found | ch
         x = polish(xl, xr, m_right)
         t = to_t(x)
-        ok = candidate & found & (t > t_min) & (t <= t_max)
+        ok = candidate & found & (t > t_min) & (t <= t_max_pad)
         # The same quotient again, with the mask inside: XLA then stores the
         # result instead of re-deriving the mask in every consumer of t.
-        return jnp.where(ok, l0 + x * R, inf) / dn_safe
+        t = jnp.where(ok, l0 + x * R, inf) / dn_safe
+        return jnp.where((t > t_max) & (t < inf), t_max, t)
 
     ref, sweep = segment
     ref = _unstack(ref)
@@ -251,8 +256,8 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
         phi = jnp.arctan2(_dot(Xp, side), _dot(Xp, ref))
         phi = jnp.where(phi < 0, phi + 2 * math.pi, phi)
         t = to_t(x)
-        ok = candidate & change[i] & (phi <= sweep) & (t > t_min) & (t <= t_max)
-        t_best = jnp.where(ok, t, t_best)
+        ok = candidate & change[i] & (phi <= sweep) & (t > t_min) & (t <= t_max_pad)
+        t_best = jnp.where(ok, jnp.minimum(t, t_max), t_best)
     return t_best
 
 
