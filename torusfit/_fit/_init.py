@@ -7,29 +7,42 @@
    ``c . (p x n) + cbar . n = 0``: one linear equation per normal. The least
    squares solution with ``|c| = 1`` is the smallest generalised eigenvector
    of the 6x6 moment matrix; eliminating ``cbar`` leaves a 3x3 symmetric
-   eigenproblem (a Schur complement). The residual of a line is its distance
-   to the axis times the sine of the angle between them.
-2. **Hypotheses.** ``n_hypotheses - 1`` random subsets of ``sample_size``
-   normals (RANSAC-style) plus the fit to all of them each give an axis, each
-   refined by iteratively reweighted least squares (Cauchy weights, MAD
-   scale) over a fixed subsample of the points.
-3. **Meridian section.** The points are mapped into the meridian half-plane
-   ``(rho, y)`` of each axis; an algebraic (Kåsa) circle fit started and a few
-   robust geometric Gauss-Newton steps refine the centre ``(R, h)`` and the
-   radius ``r``; the torus centre is the axis point at height ``h``.
-4. **Selection.** Each hypothesis is scored by the median absolute
-   geometric distance (:func:`torusfit._distance.signed_distance`) of the
-   subsample (least median of squares: indifferent to up to half outliers),
-   and the best is kept.
-5. **Polish.** A few damped, robustly reweighted Gauss-Newton steps on the
-   geometric distance over the subsample, with the chosen model (7
-   parameters circular, 8 elliptical: ``r1`` radial, ``r2`` axial, started
-   equal).
+   eigenproblem (a Schur complement). A line's residual is its distance to
+   the axis times the sine of their angle. ``n_hypotheses - 1`` random
+   subsets of ``sample_size`` normals and the set of all of them each give an
+   axis, refined by Cauchy-reweighted least squares.
+2. **Axis from the spine.** On a short arc of the ring (a 90-degree pipe
+   elbow) nearly every normal line also meets the arc's chord, which then
+   rivals the axis in the line-complex fit. But for a circular tube of radius
+   ``r`` the points ``p - r n`` (normals facing out of the tube) lie on the
+   spine circle, whose plane is normal to the axis and whose centre is the
+   torus centre. For ``n_spine`` trial radii, and two orientations of the
+   normals, a robust 3-D circle fit to ``p - t n`` gives an axis; each point
+   may swap to ``p + t n`` when that is nearer the circle, so inner walls seen
+   through a pipe's open end and wrongly oriented normals do not pull the
+   fit.
+3. **Meridian section.** For each axis, the points are mapped to the
+   meridian half-plane ``(rho, y)``; an algebraic (Kåsa) circle fit and a few
+   robust geometric Gauss-Newton steps give ``(R, h, r)``; the torus centre is
+   the axis point at height ``h``.
+4. **Selection.** Each hypothesis is scored by the median absolute geometric
+   distance of a sample of the points (least median of squares: indifferent
+   to up to half outliers), and the best is kept.
+5. **Polish.** A few damped, Cauchy-reweighted Gauss-Newton steps on the
+   geometric distance (:func:`torusfit._distance.signed_distance`) with the
+   chosen model: 7 parameters circular, 8 elliptical (``r1`` radial, ``r2``
+   axial, started equal after the circular polish).
+6. **Diagnostics.** The robust residual, relative to the tube radius, is the
+   score; a plane, a sphere and a cylinder are fitted to the same points, and
+   the start is flagged degenerate where one of them does about as well.
 
-Everything is done in coordinates centred on the points' centroid and scaled
-by their RMS spread (so float32 is enough), with fixed shapes: masks instead
-of boolean indexing, a fixed number of hypotheses and iterations. The whole
-function is jittable and ``jax.vmap`` maps it over scans.
+Everything runs on a fixed-size random sample (with replacement) of the valid
+points, in coordinates centred on its centroid and scaled by its RMS spread
+(so float32 is enough), with masks instead of boolean indexing and fixed
+numbers of hypotheses and iterations: the start is jittable, ``jax.vmap`` maps
+it over scans, and it is a deterministic function of its ``key``. Medians are
+found by bisection on counts, since a sort on XLA's CPU backend costs more
+than the rest of the start.
 """
 
 from __future__ import annotations
@@ -188,32 +201,37 @@ def _spine_hypotheses(X, N, w, offsets, n_steps):
     open end, a wrong orientation) do not pull the fit. Negative offsets
     start from the opposite orientation.
 
-    Returns the unit plane normals ``a`` and circle centres ``q``, ``(T, 3)``.
+    ``N`` is ``(M, 3)`` or, a set per offset, ``(T, M, 3)``. Returns the unit
+    plane normals ``a`` and circle centres ``q``, ``(T, 3)``.
     """
-    Sp = X[None] - offsets[:, None, None] * N[None]  # (T, M, 3)
-    Sm = X[None] + offsets[:, None, None] * N[None]
-    ww = jnp.broadcast_to(w, Sp.shape[:2])
+    # Coordinates are kept as separate (T, M) arrays so that every reduction
+    # runs along the minor axis (much faster on CPU).
+    N = jnp.broadcast_to(N, offsets.shape + X.shape)
+    t = offsets[:, None]
+    Sp = [X[None, :, i] - t * N[..., i] for i in range(3)]
+    Sm = [X[None, :, i] + t * N[..., i] for i in range(3)]
+    ww = jnp.broadcast_to(w, Sp[0].shape)
 
     def circle(S, ww):
-        sw = jnp.maximum(jnp.sum(ww, -1, keepdims=True), jnp.finfo(X.dtype).tiny)
-        mu = jnp.einsum("tm,tmi->ti", ww, S) / sw
-        D = S - mu[:, None]
-        C = jnp.einsum("tm,tmi,tmj->tij", ww, D, D)
+        sw = jnp.maximum(jnp.sum(ww, -1), jnp.finfo(X.dtype).tiny)
+        mu = [jnp.sum(ww * c, -1) / sw for c in S]
+        D = [c - m[:, None] for c, m in zip(S, mu)]
+        C = jnp.stack([jnp.stack([jnp.sum(ww * D[i] * D[j], -1) for j in range(3)], -1) for i in range(3)], -2)
         _, vec = jnp.linalg.eigh(C)
         a, e1, e2 = vec[..., :, 0], vec[..., :, 2], vec[..., :, 1]
-        u = jnp.einsum("ti,tmi->tm", e1, D)
-        v = jnp.einsum("ti,tmi->tm", e2, D)
+        u = sum(e1[:, i, None] * D[i] for i in range(3))
+        v = sum(e2[:, i, None] * D[i] for i in range(3))
         A, b = _gram3(ww, 2 * u, 2 * v, jnp.ones_like(u), u * u + v * v)
         beta = _solve3(A, b)
         cu, cv = beta[:, 0], beta[:, 1]
         rad = jnp.sqrt(jnp.maximum(beta[:, 2] + cu * cu + cv * cv, 0))
-        q = mu + cu[:, None] * e1 + cv[:, None] * e2
+        q = jnp.stack(mu, -1) + cu[:, None] * e1 + cv[:, None] * e2
         return a, q, rad
 
     def dist(S, a, q, rad):
-        D = S - q[:, None]
-        z = jnp.einsum("ti,tmi->tm", a, D)
-        inplane = jnp.sqrt(jnp.maximum(jnp.sum(D * D, -1) - z * z, 0))
+        D = [c - q[:, i, None] for i, c in enumerate(S)]
+        z = sum(a[:, i, None] * D[i] for i in range(3))
+        inplane = jnp.sqrt(jnp.maximum(D[0] * D[0] + D[1] * D[1] + D[2] * D[2] - z * z, 0))
         return jnp.sqrt((inplane - rad[:, None]) ** 2 + z * z)
 
     a, q, rad = circle(Sp, ww)
@@ -221,7 +239,7 @@ def _spine_hypotheses(X, N, w, offsets, n_steps):
         dp, dm = dist(Sp, a, q, rad), dist(Sm, a, q, rad)
         take_m = dm < dp
         res = jnp.minimum(dp, dm)
-        S = jnp.where(take_m[..., None], Sm, Sp)
+        S = [jnp.where(take_m, cm, cp) for cm, cp in zip(Sm, Sp)]
         sigma = jnp.maximum(1.4826 * _weighted_median(res, ww), 1e-6)
         a, q, rad = circle(S, ww * _cauchy(res, sigma[:, None]))
     return a, q
@@ -337,13 +355,35 @@ def _simpler_models(X, N, w):
 
 
 def _params_to_torus(base: Torus, theta, elliptical):
-    """Torus at local coordinates ``theta`` around ``base``: centre shift (3),
-    axis tilt in the tangent basis (2), ``R``, ``r1`` and (elliptical) ``r2``."""
-    e1, e2 = _perp_basis(base.axis)
-    axis = _normalize(base.axis + theta[3] * e1 + theta[4] * e2)
+    """Torus at local coordinates ``theta`` around ``base``.
+
+    ``theta``: a shift of the spine point nearest the origin (the data's
+    centroid) (3), the axis tilt in a tangent basis (2), the change of the
+    ring's curvature ``1/R``, of ``r1`` and (elliptical) of ``r2``. Anchoring
+    the ring at the data rather than at the torus centre keeps the problem
+    nearly linear on a short visible arc, where a change of ``R`` at fixed
+    centre would swing the arc through the data: Gauss-Newton steps in
+    (centre, R) overshoot there by far, and crawl when damped.
+    """
+    a = base.axis
+    e1, e2 = _perp_basis(a)
+    v = -base.center
+    v = v - jnp.sum(v * a) * a
+    nv = _safe_norm(v)
+    radial = jnp.where(nv > 0, v / jnp.where(nv > 0, nv, 1), e1)
+    spine = base.center + base.R * radial
+    axis = _normalize(a + theta[3] * e1 + theta[4] * e2)
+    kappa = 1 / base.R + theta[5]
     r1 = base.r1 + theta[6]
     r2 = base.r2 + (theta[7] if elliptical else theta[6])
-    return Torus(base.center + theta[:3], axis, base.R + theta[5], r1, r2)
+    ok = (kappa > 0) & (r1 > 0) & (r2 > 0) & (kappa * jnp.maximum(r1, r2) < 1)
+    # Inadmissible values are replaced by the base's, so that no Torus with
+    # R <= 0 is ever built (it would raise outside jit); callers see `ok`.
+    R = jnp.where(ok, 1 / jnp.where(ok, kappa, 1), base.R)
+    r1, r2 = jnp.where(ok, r1, base.r1), jnp.where(ok, r2, base.r2)
+    radial = _normalize(radial - jnp.sum(radial * axis) * axis)
+    center = spine + theta[:3] - R * radial
+    return Torus(center, axis, R, r1, r2), ok
 
 
 def _distance(torus: Torus, X, elliptical):
@@ -363,15 +403,16 @@ def _polish(torus: Torus, X, w, n_steps, elliptical):
     zero = jnp.zeros(n_par, dtype)
 
     def resid(theta, base):
-        return _distance(_params_to_torus(base, theta, elliptical), X, elliptical)
+        return _distance(_params_to_torus(base, theta, elliptical)[0], X, elliptical)
 
     def robust_cost(e, sigma):
         return jnp.sum(w * jnp.log1p((e / sigma) ** 2))
 
-    def step(_, carry):
+    def step(k, carry):
         base, lam = carry
         e = resid(zero, base)
-        sigma = jnp.maximum(1.4826 * _weighted_median(jnp.abs(e), w), 1e-6)
+        # Cauchy at 2.385 MADs: 95% efficiency at the normal distribution.
+        sigma = 2.385 * jnp.maximum(1.4826 * _weighted_median(jnp.abs(e), w), 1e-6)
         ww = w * _cauchy(e, sigma)
         J = jax.jacfwd(resid)(zero, base)
         JtJ = J.T @ (ww[:, None] * J)
@@ -379,12 +420,12 @@ def _polish(torus: Torus, X, w, n_steps, elliptical):
         damp = lam * (jnp.diag(JtJ) + 1e-9 * jnp.trace(JtJ)) + jnp.finfo(dtype).tiny
         delta = -jnp.linalg.solve(JtJ + jnp.diag(damp), Jte)
         delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, zero)
-        new = _params_to_torus(base, delta, elliptical)
+        new, admissible = _params_to_torus(base, delta, elliptical)
         e_new = _distance(new, X, elliptical)
-        # A step that does not lower the robust cost, or leaves R > r1, r2 > 0,
-        # is refused (and the damping raised).
+        # A step that does not lower the robust cost, or leaves
+        # R > max(r1, r2) > 0, is refused (and the damping raised).
         ok = robust_cost(e_new, sigma) < robust_cost(e, sigma)
-        ok = ok & (new.r1 > 0) & (new.r2 > 0) & (new.R > new.r1) & jnp.all(jnp.isfinite(e_new))
+        ok = ok & admissible & jnp.all(jnp.isfinite(e_new))
         base = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, base)
         return base, jnp.where(ok, lam * 0.3, lam * 10)
 
@@ -398,9 +439,11 @@ def _polish(torus: Torus, X, w, n_steps, elliptical):
 _STATIC = ("elliptical", "n_hypotheses", "n_spine", "sample_size", "n_score", "n_irls", "n_polish")
 
 
-def _core(P, Nrm, V, n_valid, key, *, elliptical, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish):
+def _core(P, Nrm, V, n_valid, key, flip=None, *, elliptical, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish):
     """The start from a fixed-size random sample ``P, Nrm`` (``(M, 3)``) with
-    mask ``V``; ``n_valid`` is only reported."""
+    mask ``V``; ``n_valid`` is only reported. ``flip`` (``(M,)`` bool) gives
+    a second orientation of the normals for the spine hypotheses; by default
+    the opposite one."""
     dtype = P.dtype
     finfo = jnp.finfo(dtype)
     V = V & jnp.all(jnp.isfinite(P), -1) & jnp.all(jnp.isfinite(Nrm), -1)
@@ -445,7 +488,9 @@ def _core(P, Nrm, V, n_valid, key, *, elliptical, n_hypotheses, n_spine, sample_
     # the data), for normals facing out of and into the tube.
     if n_spine > 0:
         t = jnp.exp(jnp.linspace(jnp.log(0.025), jnp.log(2.0), n_spine)).astype(dtype)
-        a_sp, q_sp = _spine_hypotheses(Xh, Nh, wh, jnp.concatenate([t, -t]), 4)
+        alt = -Nh if flip is None else jnp.where(flip[:n_score, None], -Nh, Nh)
+        Nsp = jnp.concatenate([jnp.broadcast_to(Nh, (n_spine,) + Nh.shape), jnp.broadcast_to(alt, (n_spine,) + Nh.shape)])
+        a_sp, q_sp = _spine_hypotheses(Xh, Nsp, wh, jnp.concatenate([t, t]), 4)
         a = jnp.concatenate([a, a_sp])
         q = jnp.concatenate([q, q_sp])
 
@@ -527,8 +572,11 @@ def _from_depth(origins, directions, depth, key, *, n_points, radius, **static):
     hf = has.astype(depth.dtype)
     p = jnp.where(n_valid > 0, hf / jnp.maximum(jnp.sum(hf), 1), 1 / hf.shape[0])
     idx = jax.random.choice(k_sub, hf.shape[0], (n_points,), p=p)
-    P, Nrm, V = normals_at_pixels(origins, directions, depth, idx // W, idx % W, radius=radius, orient="convex")
-    return _core(P, Nrm, V, n_valid, k_core, **static)
+    rows, cols = idx // W, idx % W
+    P, Nrm, V = normals_at_pixels(origins, directions, depth, rows, cols, radius=radius, orient="convex")
+    # The spine hypotheses also try the normals facing the sensor.
+    flip = jnp.sum(Nrm * directions[rows, cols], -1) > 0
+    return _core(P, Nrm, V, n_valid, k_core, flip, **static)
 
 
 def _check_options(model, n_hypotheses, sample_size, n_points, n_score):

@@ -10,8 +10,9 @@ division. It is robust in three steps:
 * a gate: a neighbour farther from the centre point than ``gate`` times the
   distance between adjacent rays at that depth (per pixel of offset) is
   another surface, or an outlier, and is left out. A pixel whose own depth is
-  an outlier has few neighbours within the gate and gets no normal, which is
-  how most outliers of a scan are kept out of the automatic start;
+  an outlier has few neighbours within the gate, or lies off the plane of its
+  neighbours by more than 3 robust sigmas, and gets no normal: that is how
+  most outliers of a scan are kept out of the automatic start;
 * iteratively reweighted refits, with Tukey weights on the distance from the
   plane at a scale of 4.7 MADs (medians by bisection: XLA's CPU sort is slow);
 * a regression of the height over the plane on the squared pixel radius,
@@ -133,6 +134,12 @@ def _local_fit(d, ok, spacing, radius, gate, n_irls, min_fraction):
         w = jnp.where(ok & (jnp.abs(u) < 1), (1 - u * u) ** 2, 0).astype(dtype)
         n, h, det, S = fit(w)
 
+    # The centre's own point must lie on its plane: a pixel whose depth is
+    # an outlier, but not so far off that the gate isolates it, fails here.
+    centre = len(offs) // 2
+    sigma = jnp.maximum(1.4826 * _median(jnp.abs(h), w), 0.05 * spacing + tiny)
+    on_plane = jnp.abs(h[:, centre]) <= 3 * sigma
+
     # Curvature sign: weighted slope of h against q.
     Sq, Sh = w @ q, jnp.sum(w * h, -1)
     slope = S * jnp.sum(w * h * q, -1) - Sh * Sq
@@ -141,7 +148,7 @@ def _local_fit(d, ok, spacing, radius, gate, n_irls, min_fraction):
     X = np.stack([np.ones(len(offs)), offs[:, 1], offs[:, 0]], 1)
     full = float(np.linalg.det(X.T @ X) / len(offs) ** 3)
     count = jnp.sum(ok, -1)
-    valid = (count >= min_fraction * len(offs)) & (det >= 0.1 * full * jnp.maximum(S, 1) ** 3) & (S > 0)
+    valid = (count >= min_fraction * len(offs)) & (det >= 0.1 * full * jnp.maximum(S, 1) ** 3) & (S > 0) & on_plane
     return n, slope, valid
 
 

@@ -39,7 +39,7 @@ _TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
 
 
 def _tolerances(dtype):
-    return (1e-5, 1e-7) if jnp.finfo(dtype).bits <= 32 else (1e-9, 1e-12)
+    return (1e-5, 1e-7) if jnp.finfo(dtype).bits <= 32 else (1e-8, 1e-10)
 
 
 def _solver(name: str, dtype):
@@ -60,11 +60,17 @@ def _residual_fn(kind: str):
 def _solve(theta0, axis0, data, mask, delta, *, kind, elliptical, loss, solver, backend, max_steps):
     """One robust least-squares solve; returns ``(theta, status, steps)``."""
     resid = _residual_fn(kind)
+    dtype = theta0.dtype
+    # optimistix makes its damping and step-size scalars with jnp.array(1.0),
+    # which is float64 under x64: keep the parameter vector in that default
+    # dtype too (and the residuals in the data's), or its linear solves see
+    # mixed structures. The residuals are computed in the data's dtype.
+    theta0 = theta0.astype(jnp.result_type(float))
 
     def fn(theta, args):
         data, mask, delta = args
-        torus = _params.from_theta(theta, axis0, elliptical)
-        return robust(resid(torus, *data, mask), loss, delta)
+        torus = _params.from_theta(theta.astype(dtype), axis0, elliptical)
+        return robust(resid(torus, *data, mask), loss, delta).astype(theta.dtype)
 
     args = (data, mask, delta)
     if backend == "jaxopt":
@@ -72,11 +78,11 @@ def _solve(theta0, axis0, data, mask, delta, *, kind, elliptical, loss, solver, 
 
         theta, ok, steps = least_squares(fn, theta0, args, max_steps=max_steps)
         status = jnp.where(ok, optx.RESULTS.successful._value, optx.RESULTS.max_steps_reached._value)
-        return theta, status, steps
+        return theta.astype(dtype), status, steps
     sol = optx.least_squares(
-        fn, _solver(solver, theta0.dtype), theta0, args, max_steps=max_steps, throw=False
+        fn, _solver(solver, dtype), theta0, args, max_steps=max_steps, throw=False
     )
-    return sol.value, sol.result._value, sol.stats["num_steps"]
+    return sol.value.astype(dtype), sol.result._value, sol.stats["num_steps"]
 
 
 def _canonical_sign(torus: Torus, toward) -> Torus:

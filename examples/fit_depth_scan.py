@@ -1,0 +1,40 @@
+"""Synthesise a depth scan of a torus, fit it with no hand-given start, print the table.
+
+Run: python examples/fit_depth_scan.py [--seed N] [--model circular|elliptical]
+"""
+
+import argparse
+import math
+
+import numpy as np
+
+import data_synth
+import torusfit
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    parser.add_argument("--model", default="circular", choices=["circular", "elliptical"])
+    args = parser.parse_args(argv)
+
+    # An 80x60 depth image of a random torus 2.5-5 m away, 1 mm Gaussian noise.
+    scan = data_synth.synth("random", seed=args.seed)
+    print(scan.meta.get("description", "random scan") if hasattr(scan, "meta") else "random scan")
+    print(f"{int(np.isfinite(scan.depth).sum())} pixels with a return")
+
+    result = torusfit.fit_scan(scan, model=args.model)
+    result.summary()
+
+    truth, fitted = scan.truth, result.torus
+    size = float(truth.R + max(truth.r1, truth.r2))
+    cos = abs(float(np.dot(np.asarray(fitted.axis), np.asarray(truth.axis))))
+    print("errors against the truth:")
+    print(f"  centre {float(np.linalg.norm(fitted.center - truth.center)) / size:.2e} of the size, "
+          f"axis {math.degrees(math.acos(min(1.0, cos))):.3f} deg, "
+          f"R {abs(float(fitted.R / truth.R) - 1):.2e}, r1 {abs(float(fitted.r1 / truth.r1) - 1):.2e} "
+          f"(relative)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,192 @@
+"""torusfit.fit: recovery of known tori, uncertainty, backends, bad input."""
+
+import math
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import data_synth
+import torusfit
+from torusfit import Torus
+
+
+def _errors(result, truth):
+    t = result.torus
+    axis_deg = math.degrees(math.acos(min(1.0, abs(float(jnp.dot(t.axis, truth.axis))))))
+    size = float(truth.R + max(truth.r1, truth.r2))
+    return dict(
+        center=float(jnp.linalg.norm(t.center - truth.center)) / size,
+        axis_deg=axis_deg,
+        R=abs(float(t.R / truth.R) - 1),
+        r1=abs(float(t.r1 / truth.r1) - 1),
+        r2=abs(float(t.r2 / truth.r2) - 1),
+    )
+
+
+@pytest.mark.parametrize("seed, model", [(0, "circular"), (4, "elliptical")])
+def test_fit_recovers_a_random_scan_without_a_start(seed, model):
+    scan = data_synth.synth("random", seed=seed)  # 80x60, Gaussian noise 1 mm
+    assert not scan.truth.is_segment
+    o, d = scan.rays()
+    # float32, JAX's default (the test session has x64 on, so say it).
+    res = torusfit.fit(o.astype(jnp.float32), d.astype(jnp.float32),
+                       np.asarray(scan.depth, np.float32), model=model)
+    assert res.torus.center.dtype == jnp.float32
+    assert bool(res.converged), res.message
+    err = _errors(res, scan.truth)
+    assert err["center"] < 0.01 and err["axis_deg"] < 1 and err["R"] < 0.02
+    assert err["r1"] < 0.03 and err["r2"] < 0.03, err
+    # The reported uncertainty is consistent with the actual error.
+    tr = scan.truth
+    truth = np.array([*np.asarray(tr.center), float(tr.R), float(tr.r1)])
+    got = np.array([*np.asarray(res.torus.center), float(res.torus.R), float(res.torus.r1)])
+    z = (got - truth) / np.asarray(res.stderr)[[0, 1, 2, 5, 6]]
+    assert np.all(np.abs(z) < 6), z
+    # Conventions: the axis faces the camera; inliers are in image shape.
+    cam = np.asarray(scan.rays()[0][0, 0])
+    assert float(jnp.dot(res.torus.axis, jnp.asarray(cam) - res.torus.center)) >= 0
+    assert res.inliers.shape == scan.depth.shape
+    assert len(res.names) == len(res.stderr) == (8 if model == "elliptical" else 7)
+    text = res.summary()
+    assert "R" in text and "std. error" in text
+
+
+def test_not_a_torus_is_not_a_confident_fit():
+    # A plane in front of the camera: the fit must not claim success.
+    cam = torusfit.Camera.look_at([0.0, 0.0, 2.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], width=80,
+                                  height=60, hfov=math.radians(50.0))
+    o, d = cam.rays()
+    t = (0.0 - o[..., 2]) / d[..., 2]
+    rng = np.random.default_rng(0)
+    depth = np.asarray(t) + 0.001 * rng.normal(size=t.shape)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = torusfit.fit(o, d, depth)
+    assert not bool(res.converged)
+    assert any(issubclass(w.category, torusfit.FitWarning) for w in caught)
+    assert res.message
+
+
+def test_bad_input_raises_before_tracing():
+    o = np.zeros((20, 30, 3))
+    d = np.ones((20, 30, 3))
+    with pytest.raises(ValueError, match="no valid"):
+        torusfit.fit(o, d, np.full((20, 30), np.nan))
+    few = np.full((20, 30), np.nan)
+    few[0, :10] = 1.0
+    with pytest.raises(ValueError, match="at least 50"):
+        torusfit.fit(o, d, few)
+    with pytest.raises(ValueError, match="origins"):
+        torusfit.fit(np.zeros((20, 31, 3)), d, np.ones((20, 30)))
+    with pytest.raises(ValueError, match="directions"):
+        torusfit.fit(o, np.ones((20, 30, 2)), np.ones((20, 30)))
+    for kwargs, word in [(dict(model="square"), "model"), (dict(loss="l1"), "loss"),
+                         (dict(solver="bfgs"), "solver"), (dict(backend="scipy"), "backend"),
+                         (dict(backend="jaxopt", solver="dogleg"), "jaxopt"),
+                         (dict(max_steps=0), "max_steps")]:
+        with pytest.raises(ValueError, match=word):
+            torusfit.fit(o, d, np.ones((20, 30)), **kwargs)
+    with pytest.raises(ValueError, match="init"):
+        torusfit.fit(o, d, np.ones((20, 30)), init="torus")
+    with pytest.raises(ValueError, match="points"):
+        torusfit.fit_points(np.zeros((100, 2)))
+
+
+def _small_problem(dtype, seed=3):
+    scan = data_synth.synth("random", seed=seed, noise=False)
+    o, d = scan.rays()
+    depth = np.asarray(scan.depth, np.float64)
+    valid = np.isfinite(depth)
+    o = np.asarray(o, np.float64)[valid][::2]
+    d = np.asarray(d, np.float64)[valid][::2]
+    t = depth[valid][::2]
+    tr = scan.truth
+    truth = Torus(*(np.asarray(x, np.float64) for x in (tr.center, tr.axis, tr.R, tr.r1, tr.r2)))
+    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    return cast(o), cast(d), cast(t), jax.tree.map(cast, truth)
+
+
+def test_jaxopt_backend_agrees_with_optimistix():
+    o, d, t, truth = _small_problem(jnp.float64)
+    rng = np.random.default_rng(1)
+    t = t + 1e-3 * rng.normal(size=t.shape)
+    start = Torus(truth.center + 0.01, truth.axis + jnp.array([0.02, 0, 0]), truth.R * 1.03,
+                  truth.r1 * 0.97, truth.r1 * 0.97)
+    a = torusfit.fit(o, d, t, init=start, loss="linear")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="JAXopt is no longer maintained", category=DeprecationWarning)
+        b = torusfit.fit(o, d, t, init=start, loss="linear", backend="jaxopt")
+    assert bool(a.converged) and bool(b.converged), (a.message, b.message)
+    for x, y in zip(jax.tree.leaves(a.torus), jax.tree.leaves(b.torus)):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-8)
+
+
+def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
+    o, d, t, truth = _small_problem(jnp.float64)
+    valid = jnp.ones(t.shape, bool)
+    key = jax.random.key(0)
+
+    def R_of(depth):
+        res = torusfit.fit_core((o, d, depth), valid, truth, key, loss="linear")
+        return res.torus.R
+
+    g = jax.grad(R_of)(t)
+    assert np.all(np.isfinite(np.asarray(g)))
+    rng = np.random.default_rng(2)
+    for _ in range(2):
+        v = jnp.asarray(rng.normal(size=t.shape))
+        h = 1e-5
+        fd = (float(R_of(t + h * v)) - float(R_of(t - h * v))) / (2 * h)
+        np.testing.assert_allclose(float(jnp.dot(g, v)), fd, rtol=1e-5, atol=1e-9)
+
+
+def test_fit_points_recovers_a_sampled_torus():
+    rng = np.random.default_rng(5)
+    truth = Torus(np.array([0.1, -0.2, 0.3]), np.array([0.3, 0.1, 1.0]), 0.4, 0.12, 0.12)
+    u, v = rng.uniform(0, 2 * np.pi, (2, 3000))
+    e1 = np.cross(np.asarray(truth.axis), [1.0, 0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(np.asarray(truth.axis), e1)
+    radial = np.cos(u)[:, None] * e1 + np.sin(u)[:, None] * e2
+    pts = (np.asarray(truth.center) + (0.4 + 0.12 * np.cos(v))[:, None] * radial
+           + (0.12 * np.sin(v))[:, None] * np.asarray(truth.axis))
+    pts = pts + 0.0005 * rng.normal(size=pts.shape)
+    res = torusfit.fit_points(pts.astype(np.float32))
+    assert bool(res.converged), res.message
+    err = _errors(res, truth)
+    assert err["center"] < 0.005 and err["axis_deg"] < 0.5 and err["R"] < 0.01 and err["r1"] < 0.01
+
+
+def test_covariance_covers_the_truth():
+    # Over 200 noise draws of one Gaussian scan, the reported 95% intervals
+    # must cover the truth 90-98% of the time for every parameter.
+    o, d, t, truth = _small_problem(jnp.float64, seed=0)
+    o, d, t = o[::3], d[::3], t[::3]
+    sigma = 2e-3
+    draws = 200
+    noise = jnp.asarray(np.random.default_rng(7).normal(size=(draws,) + t.shape)) * sigma
+    valid = jnp.ones(t.shape, bool)
+    key = jax.random.key(0)
+    fit = jax.jit(jax.vmap(lambda dt: torusfit.fit_core((o, d, t + dt), valid, truth, key)))
+    res = fit(noise)
+    converged = np.asarray(res.converged)
+    assert converged.mean() >= 0.98, np.asarray(res.status)
+    # Errors in the reporting basis: centre, axis angles about the basis at
+    # each fitted axis, radii.
+    from torusfit._fit._params import tangent_basis
+
+    def errors(tor):
+        e1, e2 = tangent_basis(tor.axis)
+        a = truth.axis * jnp.sign(jnp.dot(truth.axis, tor.axis))
+        return jnp.concatenate([tor.center - truth.center,
+                                jnp.stack([jnp.dot(a, e1), jnp.dot(a, e2)]) * -1,
+                                jnp.stack([tor.R - truth.R, tor.r1 - truth.r1])])
+
+    err = jax.vmap(errors)(res.torus)
+    inside = np.abs(np.asarray(err)) <= 1.96 * np.asarray(res.stderr)
+    coverage = inside[converged].mean(0)
+    print("coverage per parameter:", np.round(coverage, 3))
+    assert np.all(coverage >= 0.90) and np.all(coverage <= 0.98), coverage
