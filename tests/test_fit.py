@@ -58,10 +58,10 @@ def test_not_a_torus_is_not_a_confident_fit():
     # A plane in front of the camera: the fit must not claim success.
     cam = torusfit.Camera.look_at([0.0, 0.0, 2.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], width=80,
                                   height=60, hfov=math.radians(50.0))
-    o, d = cam.rays()
+    o, d = (x.astype(jnp.float32) for x in cam.rays())  # shares the float32 compilation above
     t = (0.0 - o[..., 2]) / d[..., 2]
     rng = np.random.default_rng(0)
-    depth = np.asarray(t) + 0.001 * rng.normal(size=t.shape)
+    depth = (np.asarray(t) + 0.001 * rng.normal(size=t.shape)).astype(np.float32)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = torusfit.fit(o, d, depth)
