@@ -23,17 +23,27 @@
    fit.
 3. **Meridian section.** For each axis, the points are mapped to the
    meridian half-plane ``(rho, y)``; an algebraic (Kåsa) circle fit and a few
-   robust geometric Gauss-Newton steps give ``(R, h, r)``; the torus centre is
-   the axis point at height ``h``.
-4. **Selection.** Each hypothesis is scored by the median absolute geometric
-   distance of a sample of the points (least median of squares: indifferent
+   robust geometric Gauss-Newton steps give ``(R, h, r)``, and for the
+   elliptical model an algebraic axis-aligned ellipse fit with the circle's
+   robust weights gives ``(R, h, r1, r2)``; the torus centre is the axis
+   point at height ``h``.
+4. **Selection.** Each hypothesis is scored by the median absolute
+   (closed-form circular, or Sampson elliptical) distance of a sample of the
+   points (least median of squares: indifferent
    to up to half outliers), and the best is kept.
 5. **Polish.** A few damped, Cauchy-reweighted Gauss-Newton steps on the
-   geometric distance (:func:`torusfit._distance.signed_distance`) with the
-   chosen model: 7 parameters circular, 8 elliptical (``r1`` radial, ``r2``
-   axial, started equal after the circular polish).
-6. **Diagnostics.** The robust residual, relative to the tube radius, is the
-   score; a plane, a sphere and a cylinder are fitted to the same points, and
+   geometric distance with the chosen model: 7 parameters circular, 8
+   elliptical (``r1`` radial, ``r2`` axial; started from the hypothesis's
+   circle, polished as a circle first: a partly seen section's radial
+   semi-axis trades off against ``R``, and the circle is the better
+   conditioned start; the residual is the first-order (Sampson) distance,
+   exact on the surface). The parameters are local: the shift of the spine point nearest
+   the data, the axis tilt, the ring's curvature ``1/R`` and the tube radii.
+   In (centre, ``R``) a short visible arc makes the problem so curved that
+   full steps overshoot by far and damped ones crawl.
+6. **Diagnostics.** The robust residual of the exact distance
+   (:func:`torusfit._distance.signed_distance`), relative to the tube radius,
+   is the score; a plane, a sphere and a cylinder are fitted to the same points, and
    the start is flagged degenerate where one of them does about as well.
 
 Everything runs on a fixed-size random sample (with replacement) of the valid
@@ -143,12 +153,6 @@ def _weighted_median(x, w, n_steps=16):
 
 def _cauchy(r, sigma):
     return 1 / (1 + (r / sigma) ** 2)
-
-
-def _sym_solve(A, b, ridge):
-    """Solve ``(A + ridge I) x = b`` for small SPD systems, batched."""
-    n = A.shape[-1]
-    return jnp.linalg.solve(A + ridge[..., None, None] * jnp.eye(n, dtype=A.dtype), b[..., None])[..., 0]
 
 
 # --------------------------------------------------------------------------- axis
@@ -310,6 +314,49 @@ def _circle_distance(rho, y, R, h, r):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, D2, 1)), 0) - r
 
 
+def _ellipse_fit(rho, y, w, R, h, r):
+    """Axis-aligned ellipse ``(rho - R)^2 / r1^2 + (y - h)^2 / r2^2 = 1`` through
+    ``(rho, y)`` with weights ``w``: the algebraic fit
+    ``A rho^2 + (1 - A) y^2 + C rho + D y + E = 0``. Falls back to the circle
+    ``(R, h, r)`` where the conic is not such an ellipse, and keeps the aspect
+    within [1/3, 3]."""
+    dtype = rho.dtype
+    F = jnp.stack([rho * rho - y * y, rho, y, jnp.ones_like(rho)], -1)
+    z = -y * y
+    G = jnp.einsum("...l,...li,...lj->...ij", w, F, F)
+    g = jnp.einsum("...l,...li,...l->...i", w, F, z)
+    tr = jnp.trace(G, axis1=-2, axis2=-1)
+    G = G + (1e-7 * tr + jnp.finfo(dtype).tiny)[..., None, None] * jnp.eye(4, dtype=dtype)
+    A, C, D, E = jnp.moveaxis(jnp.linalg.solve(G, g[..., None])[..., 0], -1, 0)
+    B = 1 - A
+    ok = (A > 0) & (B > 0)
+    As, Bs = jnp.where(ok, A, 1), jnp.where(ok, B, 1)
+    Re, he = -C / (2 * As), -D / (2 * Bs)
+    Fc = As * Re * Re + Bs * he * he - E
+    ok = ok & (Fc > 0)
+    Fs = jnp.where(ok, Fc, 1)
+    r1, r2 = jnp.sqrt(Fs / As), jnp.sqrt(Fs / Bs)
+    ok = ok & (r2 < 3 * r1) & (r1 < 3 * r2) & (r1 < 0.99 * Re) & jnp.isfinite(Re + he + r1 + r2)
+    return (
+        jnp.where(ok, Re, R),
+        jnp.where(ok, he, h),
+        jnp.where(ok, r1, r),
+        jnp.where(ok, r2, r),
+    )
+
+
+def _ellipse_sampson(rho, y, R, h, r1, r2):
+    """First-order (Sampson) distance to the meridian ellipse: exact on the
+    curve and for circles; cheap and smooth (zero, not NaN, gradients at the
+    centre)."""
+    su, sy = (rho - R) / r1, (y - h) / r2
+    gu, gy = su / r1, sy / r2
+    s2, g2 = su * su + sy * sy, gu * gu + gy * gy
+    ok = (s2 > 0) & (g2 > 0)
+    rs = jnp.sqrt(jnp.where(ok, s2, 1))
+    return jnp.where(ok, (rs - 1) * rs / jnp.sqrt(jnp.where(ok, g2, 1)), -jnp.minimum(r1, r2))
+
+
 # --------------------------------------------------------------------------- simpler models
 
 
@@ -387,12 +434,16 @@ def _params_to_torus(base: Torus, theta, elliptical):
 
 
 def _distance(torus: Torus, X, elliptical):
-    """Signed distance; the closed form for a circular model (r1 == r2 by
-    construction there), the meridian ellipse distance otherwise."""
-    if elliptical:
-        return signed_distance(torus, X)
+    """The polish's residual: the signed distance in closed form for a circular
+    model (``r1 == r2`` by construction there); for an elliptical one its
+    first-order (Sampson) approximation ``g / |grad g|`` with
+    ``g = sqrt((u/r1)^2 + (y/r2)^2) - 1`` in the meridian plane, which is
+    exact on the surface and for circles and ~10x cheaper than the exact
+    point-to-ellipse distance (which the final fit uses)."""
     rho, y = _meridian(torus.axis, torus.center, X)
-    return _circle_distance(rho, y, torus.R, 0, torus.r1)
+    if not elliptical:
+        return _circle_distance(rho, y, torus.R, 0, torus.r1)
+    return _ellipse_sampson(rho, y, torus.R, 0, torus.r1, torus.r2)
 
 
 def _polish(torus: Torus, X, w, n_steps, elliptical):
@@ -403,18 +454,18 @@ def _polish(torus: Torus, X, w, n_steps, elliptical):
     zero = jnp.zeros(n_par, dtype)
 
     def resid(theta, base):
-        return _distance(_params_to_torus(base, theta, elliptical)[0], X, elliptical)
+        e = _distance(_params_to_torus(base, theta, elliptical)[0], X, elliptical)
+        return e, e
 
     def robust_cost(e, sigma):
         return jnp.sum(w * jnp.log1p((e / sigma) ** 2))
 
     def step(k, carry):
         base, lam = carry
-        e = resid(zero, base)
+        J, e = jax.jacfwd(resid, has_aux=True)(zero, base)
         # Cauchy at 2.385 MADs: 95% efficiency at the normal distribution.
         sigma = 2.385 * jnp.maximum(1.4826 * _weighted_median(jnp.abs(e), w), 1e-6)
         ww = w * _cauchy(e, sigma)
-        J = jax.jacfwd(resid)(zero, base)
         JtJ = J.T @ (ww[:, None] * J)
         Jte = J.T @ (ww * e)
         damp = lam * (jnp.diag(JtJ) + 1e-9 * jnp.trace(JtJ)) + jnp.finfo(dtype).tiny
@@ -436,10 +487,12 @@ def _polish(torus: Torus, X, w, n_steps, elliptical):
 # --------------------------------------------------------------------------- the whole start
 
 
-_STATIC = ("elliptical", "n_hypotheses", "n_spine", "sample_size", "n_score", "n_irls", "n_polish")
+_STATIC = ("elliptical", "n_hypotheses", "n_spine", "sample_size", "n_score", "n_irls", "n_polish", "n_refine")
 
 
-def _core(P, Nrm, V, n_valid, key, flip=None, *, elliptical, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish):
+def _core(
+    P, Nrm, V, n_valid, key, flip=None, *, elliptical, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish, n_refine
+):
     """The start from a fixed-size random sample ``P, Nrm`` (``(M, 3)``) with
     mask ``V``; ``n_valid`` is only reported. ``flip`` (``(M,)`` bool) gives
     a second orientation of the normals for the spine hypotheses; by default
@@ -459,15 +512,13 @@ def _core(P, Nrm, V, n_valid, key, flip=None, *, elliptical, n_hypotheses, n_spi
     s = jnp.where(s > 0, s, 1)
     Xs = jnp.where(V[:, None], (P - mu) / s, 0)
     Ns = Nrm
-    n_points = P.shape[0]
-    k_hyp = key
     ms = jnp.cross(Xs, Ns)
     # The hypotheses are refined and scored on the first n_score of them.
     Xh, Nh, mh, wh = Xs[:n_score], Ns[:n_score], ms[:n_score], ws[:n_score]
 
     # Axis hypotheses: line-complex fits to random subsets and to all normals.
     ph = jnp.where(jnp.sum(wh) > 0, wh / jnp.maximum(jnp.sum(wh), 1), 1 / n_score)
-    sub = jax.random.choice(k_hyp, n_score, (n_hypotheses - 1, sample_size), p=ph)
+    sub = jax.random.choice(key, n_score, (n_hypotheses - 1, sample_size), p=ph)
     c_sub, cb_sub, _ = _axis_from_lines(mh[sub], Nh[sub], jnp.ones(sub.shape, dtype))
     c_all, cb_all, _ = _axis_from_lines(ms, Ns, ws)
     c = jnp.concatenate([c_all[None], c_sub])
@@ -500,17 +551,31 @@ def _core(P, Nrm, V, n_valid, key, flip=None, *, elliptical, n_hypotheses, n_spi
     r = jnp.clip(r, finfo.eps, 0.99 * jnp.abs(R))
     R = jnp.maximum(jnp.abs(R), finfo.eps)
     d = _circle_distance(rho, y, R[:, None], h[:, None], r[:, None])
+    if elliptical:
+        # Scored with the section's ellipse, weighted as the circle fit left
+        # the points; but polished from the circle: the radial semi-axis of a
+        # partly seen section trades off against R, and the circle is the
+        # better-conditioned start.
+        sigma = jnp.maximum(1.4826 * _weighted_median(jnp.abs(d), wh[None]), 1e-6)
+        Re, he, r1, r2 = _ellipse_fit(rho, y, wh[None] * _cauchy(d, 2.385 * sigma[:, None]), R, h, r)
+        d = _ellipse_sampson(rho, y, Re[:, None], he[:, None], r1[:, None], r2[:, None])
     score = _weighted_median(jnp.abs(d), wh[None])
     score = jnp.where(jnp.isfinite(score) & jnp.isfinite(R) & jnp.isfinite(h), score, finfo.max)
-    best = jnp.argmin(score)
-    torus = Torus(q[best] + h[best] * a[best], a[best], R[best], r[best], r[best])
-
-    torus = _polish(torus, Xs, ws, n_polish, False)
-    if elliptical:
-        torus = _polish(torus, Xs, ws, n_polish, True)
+    # Local optimisation of the few best (LO-RANSAC): a hypothesis a few
+    # degrees off can score worse than a wrong one that fits a fat tube
+    # around the chord of a short arc, until a few Gauss-Newton steps.
+    k = min(n_refine, score.shape[0])
+    _, top = jax.lax.top_k(-score, k)
+    cand = Torus(q[top] + h[top, None] * a[top], a[top], R[top], r[top], r[top])
+    cand = jax.vmap(lambda t: _polish(t, Xh, wh, 3, elliptical))(cand)
+    e_c = jax.vmap(lambda t: _distance(t, Xh, elliptical))(cand)
+    score_c = _weighted_median(jnp.abs(e_c), wh[None])
+    score_c = jnp.where(jnp.isfinite(score_c), score_c, finfo.max)
+    torus = jax.tree_util.tree_map(lambda x: x[jnp.argmin(score_c)], cand)
+    torus = _polish(torus, Xs, ws, n_polish, elliptical)
 
     # Diagnostics of the polished torus.
-    e = _distance(torus, Xs, elliptical)
+    e = signed_distance(torus, Xs) if elliptical else _distance(torus, Xs, False)
     resid = 1.4826 * _weighted_median(jnp.abs(e), ws)
     inl = jnp.sum(ws * (jnp.abs(e) <= 3 * resid)) / jnp.maximum(jnp.sum(ws), 1)
     extent = jnp.sqrt(jnp.max(jnp.where(ws > 0, jnp.sum((Xs - torus.center) ** 2, -1), 0)))
@@ -529,7 +594,8 @@ def _core(P, Nrm, V, n_valid, key, flip=None, *, elliptical, n_hypotheses, n_spi
     rel = jnp.where(degenerate, jnp.maximum(rel, 1.0) + 1.0, rel)
     rel = jnp.where(jnp.isfinite(rel) & ~empty, jnp.minimum(rel, 1e6), 1e6)
 
-    # Without data, a finite unit torus at the centroid rather than zeros.
+    # Without data, a finite placeholder (R = the data's RMS spread, at their
+    # centroid) rather than zeros or NaN.
     fallback = Torus(jnp.zeros(3, dtype), jnp.array([0, 0, 1], dtype), jnp.asarray(1, dtype), 0.25, 0.25)
     bad = empty | ~jnp.all(jnp.isfinite(jnp.stack([torus.R, torus.r1, torus.r2, *torus.center, *torus.axis])))
     torus = jax.tree_util.tree_map(lambda f, t: jnp.where(bad, f, t), fallback, torus)
@@ -573,7 +639,9 @@ def _from_depth(origins, directions, depth, key, *, n_points, radius, **static):
     p = jnp.where(n_valid > 0, hf / jnp.maximum(jnp.sum(hf), 1), 1 / hf.shape[0])
     idx = jax.random.choice(k_sub, hf.shape[0], (n_points,), p=p)
     rows, cols = idx // W, idx % W
-    P, Nrm, V = normals_at_pixels(origins, directions, depth, rows, cols, radius=radius, orient="convex")
+    # One reweighting (not the default two): the hypotheses' robust fits
+    # absorb the rest, at a quarter of the normals' cost.
+    P, Nrm, V = normals_at_pixels(origins, directions, depth, rows, cols, radius=radius, n_irls=1, orient="convex")
     # The spine hypotheses also try the normals facing the sensor.
     flip = jnp.sum(Nrm * directions[rows, cols], -1) > 0
     return _core(P, Nrm, V, n_valid, k_core, flip, **static)
@@ -599,7 +667,7 @@ def initial_guess(
     n_points: int = 2048,
     n_score: int = 512,
     n_irls: int = 4,
-    n_polish: int = 8,
+    n_polish: int = 6,
 ) -> tuple[Torus, InitInfo]:
     """A starting torus for a fit, from points and their normals.
 
@@ -630,8 +698,8 @@ def initial_guess(
         n_score: the first ``n_score`` of those refine and score the
             hypotheses.
         n_irls: reweighting steps for each axis and each section fit.
-        n_polish: robust Gauss-Newton steps on the geometric distance (per
-            model: the elliptical start polishes a circle first).
+        n_polish: robust Gauss-Newton steps on the geometric distance (an
+            elliptical start first takes half as many with a circle).
 
     Returns:
         ``(torus, info)``: the start, in the input's units and dtype, with
@@ -677,7 +745,7 @@ def initial_guess_from_depth(
     n_points: int = 2048,
     n_score: int = 512,
     n_irls: int = 4,
-    n_polish: int = 8,
+    n_polish: int = 6,
 ) -> tuple[Torus, InitInfo]:
     """A starting torus from one depth image, without the truth.
 
@@ -724,8 +792,9 @@ def initial_guess_from_depth(
     )
 
 
-def _static(model, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish):
+def _static(model, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish, n_refine=4):
     return dict(
+        n_refine=n_refine,
         elliptical=model == "elliptical",
         n_hypotheses=n_hypotheses,
         n_spine=n_spine,

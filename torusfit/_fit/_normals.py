@@ -44,7 +44,7 @@ def _offsets(radius):
     return np.array([(di, dj) for di in range(-radius, radius + 1) for dj in range(-radius, radius + 1)], float)
 
 
-def _median(x, w, n_steps=12):
+def _median(x, w, n_steps=8):
     """Median of ``x >= 0`` along the last axis over the ``w > 0`` entries, by
     bisection on ``[0, 2 mean]`` (within ``mean / 2^(n_steps - 1)``)."""
     m = w > 0
@@ -257,18 +257,44 @@ def normals_at_pixels(
     )
 
 
+def _image_windows(points, has, radius):
+    """All windows of one ``(H, W, 3)`` image as ``(H*W, K)`` per coordinate,
+    by slicing a padded copy (a stencil) rather than a gather, which is ~3x
+    faster here; stacked along the minor axis, where reductions are cheap."""
+    H, W = has.shape
+    k = radius
+    pts = jnp.pad(points, ((k, k), (k, k), (0, 0)))
+    hp = jnp.pad(has, ((k, k), (k, k)))
+    offs = _offsets(radius).astype(int)
+    sl = lambda x, di, dj: x[k + di : k + di + H, k + dj : k + dj + W]  # noqa: E731
+    ok = jnp.stack([sl(hp, di, dj) for di, dj in offs], -1).reshape(H * W, -1) & has.reshape(-1, 1)
+    d = []
+    for i in range(3):
+        c = jnp.stack([sl(pts[..., i], di, dj) for di, dj in offs], -1).reshape(H * W, -1)
+        d.append(jnp.where(ok, c - points[..., i].reshape(-1, 1), 0))
+    return d, ok
+
+
 def normals_from_depth(
     origins: Float[ArrayLike, "*V H W 3"],
     directions: Float[ArrayLike, "*V H W 3"],
     depth: Float[ArrayLike, "*V H W"],
-    **options,
+    *,
+    radius: int = 2,
+    gate: float = 5.0,
+    n_irls: int = 2,
+    min_fraction: float = 0.5,
+    orient: str = "sensor",
 ) -> tuple[Float[Array, "*V H W 3"], Float[Array, "*V H W 3"], Bool[Array, "*V H W"]]:
     """Points ``o + depth * d`` and unit normals at every pixel of depth images.
 
-    :func:`normals_at_pixels` at all pixels, mapped over any leading view axes
-    ``V``; ``options`` are its keywords. Returns ``(points, normals, valid)``
-    of shapes ``(*V, H, W, 3)``, ``(*V, H, W, 3)``, ``(*V, H, W)``. Jittable.
+    The fit of :func:`normals_at_pixels` (same keywords) at all pixels, mapped
+    over any leading view axes ``V``. Returns ``(points, normals, valid)`` of
+    shapes ``(*V, H, W, 3)``, ``(*V, H, W, 3)``, ``(*V, H, W)``. Jittable.
+    A 160x120 image costs ~10x the ~2000 pixels the automatic start samples.
     """
+    if orient not in _ORIENT:
+        raise ValueError(f"orient must be one of {_ORIENT}, got {orient!r}")
     depth = jnp.asarray(depth)
     dtype = jnp.result_type(depth, float)
     depth = depth.astype(dtype)
@@ -276,18 +302,34 @@ def normals_from_depth(
     origins = jnp.broadcast_to(jnp.asarray(origins, dtype), shape)
     directions = jnp.broadcast_to(jnp.asarray(directions, dtype), shape)
     H, W = depth.shape[-2:]
-    rows, cols = (x.reshape(-1) for x in jnp.meshgrid(jnp.arange(H), jnp.arange(W), indexing="ij"))
 
-    def one(o, d, t):
-        p, n, v = normals_at_pixels(o, d, t, rows, cols, **options)
-        return p.reshape(H, W, 3), n.reshape(H, W, 3), v.reshape(H, W)
+    def one(o, dirs, t):
+        has = jnp.isfinite(t) & (t > 0)
+        tt = jnp.where(has, t, 0)
+        points = o + tt[..., None] * dirs
+        d, ok = _image_windows(points, has, radius)
+        rows, cols = (x.reshape(-1) for x in jnp.meshgrid(jnp.arange(H), jnp.arange(W), indexing="ij"))
+        p = points.reshape(-1, 3)
+        spacing = tt.reshape(-1) * _ray_spacing(dirs, rows, cols)
+        spacing = jnp.maximum(spacing, jnp.finfo(dtype).eps * jnp.linalg.norm(p, axis=-1))
+        n, slope, valid = _local_fit(d, ok, spacing, radius, gate, n_irls, min_fraction)
+        n = jnp.stack(n, -1)
+        flip = jnp.sum(n * dirs.reshape(-1, 3), -1) > 0 if orient == "sensor" else slope > 0
+        n = jnp.where(flip[:, None], -n, n)
+        hv = has.reshape(-1)
+        valid = valid & hv
+        return (
+            jnp.where(hv[:, None], p, jnp.nan).reshape(H, W, 3),
+            jnp.where(valid[:, None], n, jnp.nan).reshape(H, W, 3),
+            valid.reshape(H, W),
+        )
 
     lead = depth.shape[:-2]
+    if not lead:
+        return one(origins, directions, depth)
     flat = [x.reshape((-1,) + x.shape[len(lead):]) for x in (origins, directions, depth)]
-    p, n, v = jax.vmap(one)(*flat) if lead else one(origins, directions, depth)
-    if lead:
-        p, n, v = (x.reshape(lead + x.shape[1:]) for x in (p, n, v))
-    return p, n, v
+    p, n, v = jax.vmap(one)(*flat)
+    return tuple(x.reshape(lead + x.shape[1:]) for x in (p, n, v))
 
 
 def normals_from_points(
