@@ -35,6 +35,7 @@ tangents.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -43,6 +44,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._quartic import clamped_newton, quartic_breakpoints, regula_falsi, taylor2_step
+from ._sharding import padded_size, ray_mesh, ray_spec
 from ._torus import Torus
 
 
@@ -392,9 +394,43 @@ def intersect(
     shared = all(jnp.ndim(x) == (1 if x is C or x is A else 0) for x in (C, A, R, r1, r2, t_min, t_max))
     if segment is not None:
         shared = shared and all(jnp.ndim(x) == e for x, e in zip(segment, (1, 0)))
+    if shared and n > 1 and not any(isinstance(x, jax.core.Tracer) for x in leaves):
+        mesh = ray_mesh()
+        if mesh is not None:
+            return _sharded_hit(mesh, shape, n, args)
     if n > 2 * _TILE and shared:
         return _tiled_hit(shape, n, args)
     return _hit(shape, *args)
+
+
+def _sharded_hit(mesh, shape, n, args):
+    """Concrete rays against one torus, split over the devices' mesh: each
+    device runs the single-device kernel on its slice (``jax.shard_map``)."""
+    C, A, R, r1, r2, o, d, t_min, t_max, segment = args
+    m = padded_size(n, mesh)
+
+    def flat(x):
+        x = jnp.broadcast_to(x, shape + (3,)).reshape(n, 3)
+        return jnp.pad(x, ((0, m - n), (0, 0)), mode="edge")
+
+    h = _sharded_kernel(mesh, segment is not None)((C, A, R, r1, r2, t_min, t_max, segment), flat(o), flat(d))
+    return jax.tree.map(lambda x: x[:n].reshape(shape + x.shape[1:]), h)
+
+
+@functools.cache
+def _sharded_kernel(mesh, has_segment):
+    def local(shared, o, d):
+        C, A, R, r1, r2, t_min, t_max, segment = shared
+        k = o.shape[0]
+        if k > 2 * _TILE:
+            return _tiled_hit((k,), k, (C, A, R, r1, r2, o, d, t_min, t_max, segment))
+        return _hit((k,), C, A, R, r1, r2, o, d, t_min, t_max, segment)
+
+    rays, rays3 = ray_spec(1), ray_spec(2)
+    out = Hit(t=rays, hit=rays, point=rays3, normal=rays3)
+    return jax.jit(
+        jax.shard_map(local, mesh=mesh, in_specs=(jax.sharding.PartitionSpec(), rays3, rays3), out_specs=out)
+    )
 
 
 # Large batches against one torus run as a loop over tiles of this many rays:

@@ -3,21 +3,38 @@
 from __future__ import annotations
 
 import collections
+import functools
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._intersect import intersect
+from ._sharding import ray_mesh, ray_spec
 from ._torus import Torus
 
 
-@jax.jit
-def _chunk(torus: Torus, o, d):
+def _chunk_body(torus: Torus, o, d):
     h = intersect(torus, o, d)
     return h.t, h.hit, h.point, h.normal
+
+
+@functools.cache
+def _chunk_fn(mesh):
+    """The jitted chunk kernel; over a mesh, each device runs it on its slice."""
+    if mesh is None:
+        return jax.jit(_chunk_body)
+    rays, rays3 = ray_spec(1), ray_spec(2)
+    return jax.jit(
+        jax.shard_map(
+            _chunk_body,
+            mesh=mesh,
+            in_specs=(jax.sharding.PartitionSpec(), rays3, rays3),
+            out_specs=(rays, rays, rays3, rays3),
+        )
+    )
 
 
 def raycast(
@@ -29,6 +46,7 @@ def raycast(
     dtype=None,
     progress: Callable[[int, int], None] | None = None,
     out: dict[str, np.ndarray] | None = None,
+    devices: Sequence[jax.Device] | None = None,
 ) -> dict[str, np.ndarray]:
     """First hits of many rays, computed chunk by chunk into numpy arrays.
 
@@ -49,6 +67,12 @@ def raycast(
             files for batches larger than memory): a dict with any of the
             keys ``t``, ``hit``, ``point``, ``normal``; missing keys are
             allocated.
+        devices: the devices to split each chunk over (a 1-D
+            ``jax.sharding`` mesh over rays, ``jax.shard_map``); default
+            ``jax.devices()``: all GPUs, all hosts under
+            ``jax.distributed``, the host CPU split by
+            ``XLA_FLAGS=--xla_force_host_platform_device_count``. The chunk
+            is rounded up to a multiple of their count.
 
     Returns:
         ``dict(t=(N,), hit=(N,), point=(N, 3), normal=(N, 3))`` numpy arrays,
@@ -80,6 +104,11 @@ def raycast(
         elif out[key].shape != shape:
             raise ValueError(f"raycast: out[{key!r}] must have shape {shape}, got {out[key].shape}")
     torus = jax.tree.map(lambda x: jnp.asarray(x, dtype), torus)
+    mesh = ray_mesh(devices)
+    if mesh is not None:
+        k = mesh.devices.size
+        chunk = -(-chunk // k) * k
+    kernel = _chunk_fn(mesh)
 
     def launch(start):
         stop = min(start + chunk, n)
@@ -89,7 +118,7 @@ def raycast(
             pad = chunk - (stop - start)
             o = np.concatenate([o, np.zeros((pad, 3), dtype)])
             d = np.concatenate([d, np.zeros((pad, 3), dtype)])
-        return start, stop, _chunk(torus, o, d)
+        return start, stop, kernel(torus, o, d)
 
     def drain(s0, s1, res):
         m = s1 - s0

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._sharding import ray_mesh, shard_rays
 from .._torus import Torus
 from ._init import initial_guess
 from ._normals import normals_from_depth, normals_from_points
@@ -98,6 +99,19 @@ def _start(points, normals, nvalid, model, key, init):
     return guess, info.degenerate
 
 
+def _sharded_core(data, valid, start, key, loss_scale, devices, **static) -> FitResult:
+    """:func:`fit_core` with the measurements split over ``devices``' mesh
+    (padded rays are masked out); the inliers come back unpadded."""
+    mesh = ray_mesh(devices)
+    n = valid.shape[0]
+    data = tuple(shard_rays(x, mesh) for x in data)
+    valid = shard_rays(valid, mesh, fill=False)
+    result = fit_core(data, valid, start, key, loss_scale, **static)
+    if mesh is None:
+        return result
+    return eqx.tree_at(lambda r: r.inliers, result, jax.device_get(result.inliers)[:n])
+
+
 def _finish(result: FitResult, degenerate, start_time, shape) -> FitResult:
     flags = result.flags | jnp.where(degenerate, FLAG_DEGENERATE_START, 0)
     result = eqx.tree_at(
@@ -128,6 +142,7 @@ def fit(
     backend: str = "optimistix",
     max_steps: int = 100,
     key=None,
+    devices=None,
 ) -> FitResult:
     """Fit a torus to depth measurements along rays.
 
@@ -153,6 +168,10 @@ def fit(
         max_steps: solver steps per stage.
         key: a ``jax.random`` key (subsamples of the start and of the coarse
             stage); default ``jax.random.key(0)``: results are reproducible.
+        devices: the devices the rays are split over for the least-squares
+            stages (a 1-D ``jax.sharding`` mesh; default ``jax.devices()``,
+            see :mod:`torusfit._sharding`); results equal the single-device
+            run up to the order of floating-point sums.
 
     Returns:
         A :class:`FitResult`, in the units of the input. If the fit does not
@@ -179,8 +198,8 @@ def fit(
     start, degenerate = _start(points, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
-    result = fit_core(
-        flat, valid.reshape(-1), start, k_fit, loss_scale,
+    result = _sharded_core(
+        flat, valid.reshape(-1), start, k_fit, loss_scale, devices,
         kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
     return _finish(result, degenerate, start_time, depth.shape)
@@ -198,6 +217,7 @@ def fit_points(
     backend: str = "optimistix",
     max_steps: int = 100,
     key=None,
+    devices=None,
 ) -> FitResult:
     """Fit a torus to a point cloud (laser scanners) by the geometric
     point-to-surface distance: exact for circular tori, the point-to-ellipse
@@ -234,8 +254,8 @@ def fit_points(
     k_init, k_fit = jax.random.split(key)
     start, degenerate = _start(pts, nrm, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, pts.dtype), start)
-    result = fit_core(
-        (jnp.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale,
+    result = _sharded_core(
+        (jnp.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale, devices,
         kind="points", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
     return _finish(result, degenerate, start_time, valid.shape)

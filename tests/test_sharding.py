@@ -1,0 +1,107 @@
+"""Rays split over several devices give the single-device results.
+
+The host CPU is split into two devices with
+``XLA_FLAGS=--xla_force_host_platform_device_count=2``, which must be set
+before JAX starts, so the checks run in a fresh interpreter and report back
+as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+SCRIPT = textwrap.dedent(
+    """
+    import json, warnings
+    import jax, jax.numpy as jnp, numpy as np
+    import data_synth, torusfit
+
+    out = {"devices": len(jax.devices())}
+    one = jax.devices()[:1]
+    rng = np.random.default_rng(0)
+    tor = torusfit.Torus.circular([0.1, 0.2, 0.3], [0.2, 0.3, 1.0], 1.0, 0.3)
+    seg = torusfit.Torus(tor.center, tor.axis, 1.0, 0.3, 0.45, ref_dir=[1.0, 0.0, -0.2], sweep=1.5)
+    n = 40_001  # odd: the last device's slice is padded
+    o = (rng.normal(size=(n, 3)) * 0.2 + [0, 0, 3]).astype(np.float32)
+    d = (rng.normal(size=(n, 3)) * 0.3 + [0, 0, -1]).astype(np.float32)
+
+    # raycast splits each chunk over the devices by default.
+    a = torusfit.raycast(seg, o, d, chunk=4097)
+    b = torusfit.raycast(seg, o, d, chunk=4097, devices=one)
+    out["raycast_equal"] = all(bool(np.array_equal(a[k], b[k])) for k in a)
+    out["raycast_hits"] = int(a["hit"].sum())
+
+    # intersect on concrete rays is split too; jit traces the one-device kernel.
+    for name, torus in (("full", tor), ("segment", seg)):
+        h = torusfit.intersect(torus, o.reshape(1, n, 3), d)
+        r = jax.jit(torusfit.intersect)(torus, o, d)
+        out[name] = {
+            "shape": list(h.t.shape),
+            "t_equal": bool(np.array_equal(np.asarray(h.t)[0], np.asarray(r.t))),
+            "hit_equal": bool(np.array_equal(np.asarray(h.hit)[0], np.asarray(r.hit))),
+            "normal_diff": float(np.abs(np.asarray(h.normal)[0] - np.asarray(r.normal)).max()),
+        }
+
+    # fit: the least-squares stages see the rays split over the mesh.
+    scan = data_synth.synth("random", seed=3, resolution=(64, 48))
+    ray_o, ray_d = scan.rays()
+    warnings.simplefilter("ignore", torusfit.FitWarning)
+    f2 = torusfit.fit(ray_o, ray_d, scan.depth)
+    f1 = torusfit.fit(ray_o, ray_d, scan.depth, devices=one)
+    v2 = np.concatenate([np.ravel(x) for x in jax.tree.leaves(f2.torus)])
+    v1 = np.concatenate([np.ravel(x) for x in jax.tree.leaves(f1.torus)])
+    size = float(f1.torus.R + f1.torus.r1)
+    out["fit"] = {
+        "converged": [bool(f2.converged), bool(f1.converged)],
+        "param_diff": float(np.abs(v2 - v1).max() / size),
+        "stderr_rel": float(np.abs(np.asarray(f2.stderr) / np.asarray(f1.stderr) - 1).max()),
+        "inliers_shape": list(f2.inliers.shape),
+        "inliers_agree": float(np.mean(np.asarray(f2.inliers) == np.asarray(f1.inliers))),
+        "depth_shape": list(scan.depth.shape),
+    }
+    print("RESULT", json.dumps(out))
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def two_devices():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+def test_two_host_devices(two_devices):
+    assert two_devices["devices"] == 2
+
+
+def test_raycast_split_equals_one_device(two_devices):
+    assert two_devices["raycast_equal"]
+    assert two_devices["raycast_hits"] > 1000  # the rays do hit: the comparison means something
+
+
+@pytest.mark.parametrize("name", ["full", "segment"])
+def test_intersect_split_equals_one_device(two_devices, name):
+    r = two_devices[name]
+    assert r["shape"] == [1, 40_001]
+    assert r["t_equal"] and r["hit_equal"]
+    # The two programs fuse differently: normals agree to float32 rounding.
+    assert r["normal_diff"] <= 2e-6
+
+
+def test_fit_split_equals_one_device(two_devices):
+    r = two_devices["fit"]
+    assert r["converged"] == [True, True]
+    # Only the order of floating-point sums differs (float32).
+    assert r["param_diff"] <= 1e-4
+    assert r["stderr_rel"] <= 1e-2
+    assert r["inliers_shape"] == r["depth_shape"]
+    assert r["inliers_agree"] >= 0.999

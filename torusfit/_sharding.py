@@ -1,0 +1,69 @@
+"""Rays spread over devices with JAX's own engine (``jax.sharding``).
+
+One idea: a 1-D device mesh whose single axis, ``"rays"``, splits the ray
+(measurement) axis. Every per-ray computation in torusfit is independent
+across rays, so
+
+- :func:`torusfit.raycast` runs each chunk under ``jax.shard_map`` over the
+  mesh (each device intersects its slice with the kernel it would use alone);
+- :func:`torusfit.fit` places the flat rays, depths and mask with a
+  ``NamedSharding`` over the mesh, and XLA's partitioner (GSPMD) splits the
+  residuals and Jacobians inside the jitted fitting core; the few reductions
+  (normal equations, robust scale) become all-reduces.
+
+By default the mesh spans ``jax.devices()``: one CPU (nothing changes), all
+GPUs of a host, or, after ``jax.distributed.initialize()``, every device of a
+multi-host job. On one CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+splits the host into ``N`` devices (set before JAX starts). With a single
+device no mesh is made and the single-device code runs unchanged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+AXIS = "rays"
+
+
+def ray_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh | None:
+    """A 1-D mesh ``("rays",)`` over ``devices`` (default ``jax.devices()``),
+    or ``None`` for a single device."""
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("ray_mesh: no devices given")
+    if len(devices) == 1:
+        return None
+    return Mesh(np.asarray(devices), (AXIS,))
+
+
+def ray_spec(ndim: int) -> PartitionSpec:
+    """Split the leading (ray) axis of an ``ndim``-dimensional array."""
+    return PartitionSpec(AXIS, *([None] * (ndim - 1)))
+
+
+def padded_size(n: int, mesh: Mesh | None) -> int:
+    """``n`` rounded up to a multiple of the mesh's device count."""
+    k = 1 if mesh is None else mesh.devices.size
+    return -(-n // k) * k
+
+
+def shard_rays(x, mesh: Mesh | None, fill=None):
+    """Pad the leading axis of ``x`` to :func:`padded_size` and place it split
+    over ``mesh`` (``x`` unchanged for ``mesh=None``). The padding repeats the
+    last row (a valid ray stays a valid ray), or is ``fill`` if given (use
+    ``False`` for masks, so padded rays are ignored)."""
+    if mesh is None:
+        return x
+    x = jax.numpy.asarray(x)
+    pad = padded_size(x.shape[0], mesh) - x.shape[0]
+    if pad:
+        widths = [(0, pad)] + [(0, 0)] * (x.ndim - 1)
+        if fill is None:
+            x = jax.numpy.pad(x, widths, mode="edge")
+        else:
+            x = jax.numpy.pad(x, widths, constant_values=fill)
+    return jax.device_put(x, NamedSharding(mesh, ray_spec(x.ndim)))
