@@ -32,6 +32,38 @@ def _resolution(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
 
 
+def add_render_options(p: argparse.ArgumentParser) -> None:
+    """The scene and output options of ``render`` (shared with ``torusfit synth``)."""
+    p.add_argument("--views", type=int, default=1, help="cameras about the torus axis")
+    p.add_argument("--visible", type=float, help="hide all but this fraction behind a board")
+    p.add_argument("--side", choices=["left", "right", "top", "bottom"])
+    p.add_argument("--background", action="store_true", help="add the table / floor / wall")
+    p.add_argument("--no-noise", action="store_true", help="exact depths")
+    p.add_argument("--depth-kind", choices=["z", "range"], default="z")
+    p.add_argument("--resolution", type=_resolution, help="WIDTHxHEIGHT, same field of view")
+    p.add_argument("--png", action="store_true", help="also write 16-bit PNG (mm) + JSON")
+
+
+def render_options(args: argparse.Namespace) -> dict:
+    """:func:`data_synth.synth`'s keyword arguments from :func:`add_render_options`' flags."""
+    return dict(
+        views=args.views, visible=args.visible, side=args.side, background=args.background,
+        noise=not args.no_noise, depth_kind=args.depth_kind, resolution=args.resolution,
+    )
+
+
+def render_series(preset: str, seeds, out_dir: Path, *, png: bool = False, **options):
+    """Render ``preset`` for each seed into ``out_dir/PRESET_sSEED.npz`` (and PNG + JSON).
+
+    Yields ``(scan, paths)`` as each file is written.
+    """
+    from ._synth import synth
+
+    for seed in seeds:
+        scan = synth(preset, seed, **options)
+        yield scan, _write(scan, Path(out_dir) / f"{preset}_s{seed}", png)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m data_synth",
@@ -46,14 +78,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--out", type=Path, help="output .npz (default: PRESET_sSEED.npz)")
     r.add_argument("--count", type=int, default=1,
                    help="render seeds SEED .. SEED+COUNT-1 into the directory --out")
-    r.add_argument("--views", type=int, default=1, help="cameras about the torus axis")
-    r.add_argument("--visible", type=float, help="hide all but this fraction behind a board")
-    r.add_argument("--side", choices=["left", "right", "top", "bottom"])
-    r.add_argument("--background", action="store_true", help="add the table / floor / wall")
-    r.add_argument("--no-noise", action="store_true", help="exact depths")
-    r.add_argument("--depth-kind", choices=["z", "range"], default="z")
-    r.add_argument("--resolution", type=_resolution, help="WIDTHxHEIGHT, same field of view")
-    r.add_argument("--png", action="store_true", help="also write 16-bit PNG (mm) + JSON")
+    add_render_options(r)
 
     s = sub.add_parser("samples", help="regenerate the committed sample scans")
     s.add_argument("-o", "--out", type=Path, default=SAMPLES_DIR)
@@ -69,7 +94,8 @@ def _write(scan, out: Path, png: bool) -> list[Path]:
     return paths
 
 
-def _summary(scan) -> str:
+def summary(scan) -> str:
+    """One line about a scan: its description, shape and fractions of returns and torus."""
     valid = np.isfinite(scan.depth)
     on_torus = (scan.label == 0).mean() if scan.label is not None else float("nan")
     return (f"{scan.meta.get('description', '')}; {scan.depth.shape}, "
@@ -91,17 +117,13 @@ def main(argv: list[str] | None = None) -> int:
             for path in _write(scan, args.out / stem, png):
                 print(path)
         return 0
-    options = dict(
-        views=args.views, visible=args.visible, side=args.side, background=args.background,
-        noise=not args.no_noise, depth_kind=args.depth_kind, resolution=args.resolution,
-    )
+    options = render_options(args)
     try:
         if args.count > 1:
             out_dir = args.out or Path(f"{args.preset}_scans")
-            for seed in range(args.seed, args.seed + args.count):
-                scan = synth(args.preset, seed, **options)
-                paths = _write(scan, out_dir / f"{args.preset}_s{seed}", args.png)
-                print(f"{paths[0]}: {_summary(scan)}")
+            seeds = range(args.seed, args.seed + args.count)
+            for scan, paths in render_series(args.preset, seeds, out_dir, png=args.png, **options):
+                print(f"{paths[0]}: {summary(scan)}")
             return 0
         scan = synth(args.preset, args.seed, **options)
         out = args.out or Path(f"{args.preset}_s{args.seed}.npz")
@@ -111,5 +133,5 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for path in paths:
         print(path)
-    print(_summary(scan))
+    print(summary(scan))
     return 0

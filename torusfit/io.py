@@ -61,7 +61,8 @@ stranger cannot run code.
 Other files
 -----------
 :func:`load_points` reads point clouds (PLY, XYZ, OBJ) through trimesh;
-:func:`save_fit` / :func:`load_fit` keep fit results as JSON;
+:func:`save_fit` / :func:`load_fit` keep fit results as JSON (:func:`fit_record`
+is the same record as a dict; ``torusfit fit`` writes one per line of a ``.jsonl``);
 :func:`export_mesh` writes a :class:`~torusfit.Torus` as a watertight
 PLY/OBJ/STL/GLB mesh for MeshLab or Blender.
 """
@@ -88,6 +89,7 @@ __all__ = [
     "save_scan_png",
     "load_points",
     "save_fit",
+    "fit_record",
     "load_fit",
     "load_fit_record",
     "export_mesh",
@@ -798,6 +800,56 @@ _STATUS_ATTRS = ("converged", "message", "result", "num_steps", "steps", "iterat
                  "loss", "rms", "num_points")
 
 
+def _stderr_fields(result, stderr) -> dict | None:
+    """Standard errors as a dict of Torus field names (see :func:`fit_record`)."""
+    if stderr is None or isinstance(stderr, dict):
+        return stderr
+    names = getattr(result, "names", None)
+    values = np.asarray(stderr) if names is not None else None
+    if values is not None and values.ndim == 1 and len(values) == len(names):
+        # a FitResult's basis: cx, cy, cz, axis_e1, axis_e2, R, r1[, r2]
+        out: dict[str, list] = {}
+        for name, v in zip(names, values.tolist()):
+            field = "center" if name in ("cx", "cy", "cz") else (
+                "axis" if name.startswith("axis_") else name)
+            out.setdefault(field, []).append(v)
+        return {k: v if k in ("center", "axis") else v[0] for k, v in out.items()}
+    return {n: getattr(stderr, n) for n in _TRUTH_SHAPES if getattr(stderr, n, None) is not None}
+
+
+def fit_record(result, *, stderr=None, status: dict | None = None, unit: str = "m") -> dict:
+    """A fit result as the JSON-ready dict :func:`save_fit` writes (and
+    ``torusfit fit`` writes one per line).
+
+    Arguments as :func:`save_fit`. A :class:`~torusfit.FitResult`'s
+    ``stderr`` (in its ``names`` basis) is recorded by field: ``center``
+    (3 lengths), ``axis`` (the two small rotation angles, radians), ``R``,
+    ``r1`` and, for the elliptical model, ``r2``.
+    """
+    _check_unit(unit, "fit record")
+    torus = result if isinstance(result, Torus) else getattr(result, "torus", None)
+    if not isinstance(torus, Torus):
+        raise TypeError("save_fit needs a Torus or a result with a .torus attribute")
+    if stderr is None:
+        stderr = getattr(result, "stderr", None) if not isinstance(result, Torus) else None
+    stderr = _stderr_fields(result, stderr)
+    st = {}
+    if not isinstance(result, Torus):
+        for name in _STATUS_ATTRS:
+            v = getattr(result, name, None)
+            if v is not None and not callable(v):
+                st[name] = _jsonable(v)
+    st.update(_jsonable(status or {}))
+    return {
+        "format": "torusfit.fit",
+        "version": 1,
+        "unit": unit,
+        "torus": torus_to_dict(torus),
+        "stderr": None if stderr is None else _jsonable(stderr),
+        "status": st,
+    }
+
+
 def save_fit(
     path: str | os.PathLike,
     result,
@@ -811,50 +863,64 @@ def save_fit(
     Args:
         path: the ``.json`` file.
         result: a :class:`~torusfit.Torus`, or a fit result with a ``torus``
-            attribute; its ``stderr`` (a Torus-like object or dict of field
-            errors) and status attributes (``converged``, ``message``,
-            ``num_steps``, ``cost``...) are recorded when present.
+            attribute; its ``stderr`` (a Torus-like object, dict of field
+            errors, or a FitResult's array) and status attributes
+            (``converged``, ``message``, ``num_steps``, ``cost``...) are
+            recorded when present.
         stderr: standard errors, overriding ``result.stderr``: a dict of field
             name to value(s), or an object with the Torus field names.
         status: extra status entries (JSON-ready), merged over the result's.
         unit: the length unit of the parameters.
     """
     _check_unit(unit, path)
-    torus = result if isinstance(result, Torus) else getattr(result, "torus", None)
-    if not isinstance(torus, Torus):
-        raise TypeError("save_fit needs a Torus or a result with a .torus attribute")
-    if stderr is None:
-        stderr = getattr(result, "stderr", None) if not isinstance(result, Torus) else None
-    if stderr is not None and not isinstance(stderr, dict):
-        stderr = {
-            n: getattr(stderr, n) for n in _TRUTH_SHAPES if getattr(stderr, n, None) is not None
-        }
-    st = {}
-    if not isinstance(result, Torus):
-        for name in _STATUS_ATTRS:
-            v = getattr(result, name, None)
-            if v is not None and not callable(v):
-                st[name] = _jsonable(v)
-    st.update(_jsonable(status or {}))
-    record = {
-        "format": "torusfit.fit",
-        "version": 1,
-        "unit": unit,
-        "torus": torus_to_dict(torus),
-        "stderr": None if stderr is None else _jsonable(stderr),
-        "status": st,
-    }
+    record = fit_record(result, stderr=stderr, status=status, unit=unit)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1, allow_nan=True))
     return path
 
 
-def load_fit_record(path: str | os.PathLike, *, unit: str = "m") -> dict:
+def _read_jsonl_line(path: Path, index: int | None) -> tuple[dict, str]:
+    """Line ``index`` (0-based, blank lines not counted) of a JSON-lines file."""
+    try:
+        lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
+    except FileNotFoundError:
+        raise _fail(path, None, "fit JSON lines file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise _fail(path, None, f"cannot read fit JSON lines: {e}") from None
+    if index is None:
+        if len(lines) != 1:
+            raise _fail(path, None, f"holds {len(lines)} fits, one a line; choose one by its "
+                        "0-based index (index=; --index on the command line)")
+        index = 0
+    if not -len(lines) <= index < len(lines):
+        raise _fail(path, None, f"has {len(lines)} fits; no index {index}")
+    where = f"{path}:{index % len(lines) + 1}"  # file:line, as editors count
+    try:
+        d = json.loads(lines[index])
+    except json.JSONDecodeError as e:
+        raise _fail(where, None, f"not valid JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise _fail(where, None, "must hold a JSON object")
+    return d, where
+
+
+def load_fit_record(
+    path: str | os.PathLike, *, unit: str = "m", index: int | None = None
+) -> dict:
     """A fit JSON as a dict of ``torus`` (a :class:`~torusfit.Torus` in ``unit``), ``stderr``,
-    ``status`` and ``unit``."""
+    ``status`` and ``unit``.
+
+    A ``.jsonl`` file (``torusfit fit``'s output, one fit per line) gives its
+    line ``index`` (0-based; may be omitted when it holds one fit).
+    """
     path = Path(path)
-    d = _read_json(path, "fit")
+    if path.suffix.lower() == ".jsonl":
+        d, path = _read_jsonl_line(path, index)
+    elif index not in (None, 0):
+        raise _fail(path, None, f"index={index} needs a .jsonl file of fits")
+    else:
+        d = _read_json(path, "fit")
     if d.get("format") != "torusfit.fit":
         raise _fail(path, "format", f"is {d.get('format')!r}, expected 'torusfit.fit'")
     if d.get("version") != 1:
@@ -880,9 +946,10 @@ def load_fit_record(path: str | os.PathLike, *, unit: str = "m") -> dict:
     return {"torus": torus, "stderr": stderr, "status": status, "unit": unit}
 
 
-def load_fit(path: str | os.PathLike, *, unit: str = "m") -> Torus:
-    """The fitted :class:`~torusfit.Torus` from a JSON written by :func:`save_fit`."""
-    return load_fit_record(path, unit=unit)["torus"]
+def load_fit(path: str | os.PathLike, *, unit: str = "m", index: int | None = None) -> Torus:
+    """The fitted :class:`~torusfit.Torus` from a JSON written by :func:`save_fit`
+    (or line ``index`` of a ``.jsonl``, see :func:`load_fit_record`)."""
+    return load_fit_record(path, unit=unit, index=index)["torus"]
 
 
 # ---------------------------------------------------------------------------- mesh export
