@@ -8,6 +8,7 @@ tolerances check the wiring, not the accuracy (``test_fit.py`` does that).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -22,7 +23,7 @@ import pytest
 import torusfit
 from torusfit import Torus
 from torusfit import cli
-from torusfit.io import load_fit, load_fit_record, load_scan, save_fit
+from torusfit.io import load_fit, load_fit_record, load_scan, save_fit, save_scan
 
 RESOLUTION = "80x60"
 
@@ -64,14 +65,20 @@ def scans(tmp_path_factory, env):
 
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory, env, scans):
-    """``torusfit fit`` on seed 0, a corrupt file and seed 2, with meshes."""
+    """``torusfit fit`` on seed 0, three bad files and seed 2, with meshes."""
     work = tmp_path_factory.mktemp("fit")
-    bad = work / "corrupt.npz"
-    bad.write_bytes(scans[0].read_bytes()[:2000])  # a truncated zip
+    corrupt = work / "corrupt.npz"
+    corrupt.write_bytes(scans[0].read_bytes()[:2000])  # a truncated zip
+    sparse = work / "sparse.npz"  # a valid file with too few returns to fit
+    scan = load_scan(scans[0])
+    depth = np.full_like(scan.depth, np.nan)
+    depth[30, :20] = 1.0
+    save_scan(sparse, dataclasses.replace(scan, depth=depth, label=None))
+    bad = [corrupt, work / "missing.npz", sparse]
     out, meshes = work / "results.jsonl", work / "meshes"
     cache = Path(env["TORUSFIT_CACHE_DIR"])
     before = len(list(cache.iterdir()))
-    proc = run("fit", scans[0], bad, scans[2], "--model", "circular", "--loss", "huber",
+    proc = run("fit", scans[0], *bad, scans[2], "--model", "circular", "--loss", "huber",
                "--out", out, "--mesh", meshes, env=env)
     return dict(proc=proc, out=out, meshes=meshes, bad=bad, fitted=[scans[0], scans[2]],
                 cache_entries=(before, len(list(cache.iterdir()))))
@@ -99,7 +106,7 @@ def _torus_errors(fitted: Torus, truth: Torus) -> dict:
 
 def test_fit_writes_one_record_per_scan_close_to_truth(batch):
     proc = batch["proc"]
-    assert proc.returncode == 1, proc.stderr  # the corrupt file
+    assert proc.returncode == 1, proc.stderr  # the bad files
     lines = batch["out"].read_text().splitlines()
     assert len(lines) == 2
     for index, (line, scan_path) in enumerate(zip(lines, batch["fitted"])):
@@ -135,11 +142,12 @@ def test_fit_writes_meshes(batch):
             f"{scan_path.stem}.ply")
 
 
-def test_bad_file_gives_one_error_line_and_the_rest_go_on(batch):
+def test_bad_files_give_one_error_line_each_and_the_rest_go_on(batch):
     stderr = batch["proc"].stderr
     errors = error_lines(stderr)
-    assert len(errors) == 1, stderr
-    assert errors[0].startswith(f"torusfit: error: {batch['bad']}: ")
+    assert len(errors) == 3, stderr
+    for line, path, why in zip(errors, batch["bad"], ["not a readable", "no such", "only 20 valid"]):
+        assert line.startswith(f"torusfit: error: {path}: ") and why in line, line
     assert "Traceback" not in stderr and "FitWarning" not in stderr
 
 

@@ -26,15 +26,14 @@ import numpy as np
 
 from . import __version__
 from . import io as tio
+from ._fit._api import MODELS
+from ._fit._residuals import LOSSES
+from ._fit._solve import BACKENDS, SOLVERS
 
 PROG = "torusfit"
 EXIT_ERROR = 1
 EXIT_INTERRUPTED = 130
 
-_MODELS = ("circular", "elliptical")
-_LOSSES = ("huber", "cauchy", "linear")
-_SOLVERS = ("levenberg-marquardt", "dogleg", "gauss-newton")
-_BACKENDS = ("optimistix", "jaxopt")
 _HIT_KEYS = ("t", "hit", "point", "normal")
 
 
@@ -75,13 +74,13 @@ def _warn(message: str) -> None:
 
 
 def _error(where, message: str) -> None:
-    """Print ``torusfit: error: WHERE: MESSAGE`` as one line (the message's own copy of
-    ``WHERE``, which torusfit's errors start with, is dropped)."""
+    """Print ``torusfit: error: WHERE: MESSAGE`` as one line (just ``MESSAGE`` when it
+    starts with ``WHERE``, as torusfit's errors about a file do)."""
     where = str(where)
     message = " ".join(str(message).split())  # one line, whatever the exception held
-    if message.startswith(where + ": "):
-        message = message[len(where) + 2:]
-    _stderr_line(f"{PROG}: error: {where}: {message}")
+    if not message.startswith(where + ":"):
+        message = f"{where}: {message}"
+    _stderr_line(f"{PROG}: error: {message}")
 
 
 def _stderr_line(text: str) -> None:
@@ -193,6 +192,9 @@ def _fit(args) -> int:
             _error("--report", f"fit reports need torusfit.report and matplotlib ({e})")
             return EXIT_ERROR
 
+    if args.backend == "jaxopt" and args.solver != "levenberg-marquardt":
+        _error("--backend", "jaxopt has only --solver levenberg-marquardt")
+        return EXIT_ERROR
     # One entry per distinct file, in the order given; --resume matches on resolved paths.
     scans, seen = [], set()
     for p in args.scans:
@@ -487,13 +489,13 @@ def _parser() -> argparse.ArgumentParser:
     f.add_argument("scans", nargs="+", type=Path, metavar="SCAN", help="scan files")
     f.add_argument("--out", type=Path, required=True,
                    help="results, JSON lines (.jsonl); '-' for stdout")
-    f.add_argument("--model", choices=_MODELS, default="circular",
+    f.add_argument("--model", choices=MODELS, default="circular",
                    help="circular (7 parameters) or elliptical (8: r1 radial, r2 axial)")
-    f.add_argument("--loss", choices=_LOSSES, default="huber", help="robust loss (default huber)")
+    f.add_argument("--loss", choices=LOSSES, default="huber", help="robust loss (default huber)")
     f.add_argument("--loss-scale", type=float, default=None,
                    help="where the loss turns robust, in --unit (default: estimated)")
-    f.add_argument("--solver", choices=_SOLVERS, default="levenberg-marquardt")
-    f.add_argument("--backend", choices=_BACKENDS, default="optimistix",
+    f.add_argument("--solver", choices=SOLVERS, default="levenberg-marquardt")
+    f.add_argument("--backend", choices=BACKENDS, default="optimistix",
                    help="optimistix (default) or jaxopt (levenberg-marquardt only)")
     f.add_argument("--max-steps", type=_positive, default=100, help="solver steps per stage")
     f.add_argument("--unit", choices=sorted(tio.UNITS), default="m",
