@@ -17,7 +17,6 @@ import shutil
 import struct
 import sys
 import tempfile
-import time
 import warnings
 import zipfile
 from pathlib import Path
