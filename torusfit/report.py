@@ -163,6 +163,7 @@ def _truth_text(scan: Scan, result: FitResult) -> str | None:
         f"error: centre {centre / size:.2%} of the size, axis "
         f"{math.degrees(math.acos(min(1.0, cos))):.2f} deg, R {float(fit.R / truth.R) - 1:+.2%}, "
         f"r1 {float(fit.r1 / truth.r1) - 1:+.2%}"
+        + (f", r2 {float(fit.r2 / truth.r2) - 1:+.2%}" if result.model == "elliptical" else "")
     )
 
 
