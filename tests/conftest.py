@@ -1,5 +1,25 @@
-"""Test configuration: enable float64 in JAX for the whole test session (never in the library)."""
+"""Test configuration.
+
+- float64 is enabled in JAX for the whole test session (never in the library).
+- The scripts the tests run in fresh interpreters (examples, the README's
+  commands, the two-device checks) share one persistent JAX compilation cache
+  for the session, through ``JAX_COMPILATION_CACHE_DIR`` in the environment
+  they inherit: they fit scans of the same shapes, so the second script reuses
+  the first one's programs instead of compiling them again. The directory is
+  new for each session and removed at its end; set ``JAX_COMPILATION_CACHE_DIR``
+  yourself to keep one across sessions.
+"""
+
+import atexit
+import os
+import shutil
+import tempfile
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="torusfit-test-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)

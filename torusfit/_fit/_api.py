@@ -6,6 +6,7 @@ call the jittable :func:`torusfit._fit._solve.fit_core`.
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 
@@ -14,12 +15,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._sharding import ray_mesh, shard_rays
+from .._sharding import padded_size, ray_mesh, shard_rays
 from .._torus import Torus
 from ._init import initial_guess
 from ._normals import normals_from_depth, normals_from_points
 from ._residuals import LOSSES
-from ._result import FLAG_DEGENERATE_START, FitResult
+from ._result import FLAG_DEGENERATE_START, FLAG_MISMATCH, FitResult
 from ._solve import BACKENDS, MIN_VALID, SOLVERS, fit_core
 
 MODELS = ("circular", "elliptical")
@@ -99,27 +100,67 @@ def _start(points, normals, nvalid, model, key, init):
     return guess, info.degenerate
 
 
-def _sharded_core(data, valid, start, key, loss_scale, devices, **static) -> FitResult:
-    """:func:`fit_core` with the measurements split over ``devices``' mesh
-    (padded rays are masked out); the inliers come back unpadded."""
+def _bucket(n: int) -> int:
+    """The padded number of measurements the core is compiled for: a power
+    of two, at least 4096, so scans of similar sizes share one compilation."""
+    return max(4096, 1 << max(n - 1, 0).bit_length())
+
+
+def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResult:
+    """:func:`fit_core` on the valid measurements only, gathered and padded
+    to :func:`_bucket` (padding masked out) and split over ``devices``' mesh;
+    the inliers come back in the input's (flat) shape."""
+    valid = np.asarray(valid)
+    idx = np.flatnonzero(valid)
     mesh = ray_mesh(devices)
-    n = valid.shape[0]
-    data = tuple(shard_rays(x, mesh) for x in data)
-    valid = shard_rays(valid, mesh, fill=False)
-    result = fit_core(data, valid, start, key, loss_scale, **static)
-    if mesh is None:
-        return result
-    return eqx.tree_at(lambda r: r.inliers, result, jax.device_get(result.inliers)[:n])
+    m = padded_size(_bucket(idx.size), mesh)
+    take = np.concatenate([idx, np.full(m - idx.size, idx[-1])])
+    data = tuple(shard_rays(jnp.asarray(x)[take], mesh) for x in data)
+    mask = shard_rays(np.arange(m) < idx.size, mesh)
+    result = fit_core(data, mask, start, key, loss_scale, **static)
+    inliers = np.zeros(valid.shape, bool)
+    inliers[idx] = np.asarray(result.inliers)[: idx.size]
+    return eqx.tree_at(lambda r: r.inliers, result, jnp.asarray(inliers))
 
 
-def _finish(result: FitResult, degenerate, start_time, shape) -> FitResult:
-    flags = result.flags | jnp.where(degenerate, FLAG_DEGENERATE_START, 0)
+# A fit whose residual scale exceeds this many times the depth noise seen
+# between neighbouring inlier pixels does not explain the data.
+MISMATCH_RATIO = 3.0
+
+
+def depth_noise(depth, mask) -> float:
+    """The depth noise of images, independent of any model: the robust
+    (MAD) spread of second differences ``z[i-1] - 2 z[i] + z[i+1]`` along
+    rows and columns over triples of ``mask``ed pixels, divided by
+    ``sqrt(6)``. A smooth surface adds its curvature at the pixel scale, so
+    this errs high. ``nan`` with fewer than 30 triples."""
+    z = np.where(np.asarray(mask), np.asarray(depth, np.float64), np.nan)
+    if z.ndim < 2:
+        return math.nan
+    parts = []
+    for axis in (-1, -2):
+        a = np.moveaxis(z, axis, -1)
+        d2 = a[..., :-2] - 2 * a[..., 1:-1] + a[..., 2:]
+        parts.append(d2[np.isfinite(d2)])
+    d2 = np.concatenate(parts)
+    if d2.size < 30:
+        return math.nan
+    return float(1.4826 * np.median(np.abs(d2)) / math.sqrt(6))
+
+
+def _finish(result: FitResult, degenerate, start_time, shape, depth=None) -> FitResult:
+    jax.block_until_ready(result)  # ``seconds`` is the wall time of the finished fit
+    mismatch = False
+    if depth is not None:
+        noise = depth_noise(depth, np.asarray(result.inliers).reshape(shape))
+        mismatch = bool(np.isfinite(noise) and float(result.scale) > MISMATCH_RATIO * noise)
+    flags = result.flags | jnp.where(degenerate, FLAG_DEGENERATE_START, 0) | (FLAG_MISMATCH if mismatch else 0)
     result = eqx.tree_at(
         lambda r: (r.flags, r.converged, r.seconds, r.inliers),
         result,
         (
             flags,
-            result.converged & ~degenerate,
+            result.converged & ~degenerate & (not mismatch),
             jnp.asarray(time.perf_counter() - start_time, result.seconds.dtype),
             result.inliers.reshape(shape),
         ),
@@ -198,11 +239,11 @@ def fit(
     start, degenerate = _start(points, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
-    result = _sharded_core(
+    result = _run_core(
         flat, valid.reshape(-1), start, k_fit, loss_scale, devices,
         kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
-    return _finish(result, degenerate, start_time, depth.shape)
+    return _finish(result, degenerate, start_time, depth.shape, depth if depth.ndim >= 2 else None)
 
 
 def fit_points(
@@ -254,7 +295,7 @@ def fit_points(
     k_init, k_fit = jax.random.split(key)
     start, degenerate = _start(pts, nrm, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, pts.dtype), start)
-    result = _sharded_core(
+    result = _run_core(
         (jnp.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale, devices,
         kind="points", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )

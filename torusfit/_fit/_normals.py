@@ -30,6 +30,8 @@ outside ``jit``.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -275,6 +277,7 @@ def _image_windows(points, has, radius):
     return d, ok
 
 
+@functools.partial(jax.jit, static_argnames=("radius", "n_irls", "orient"))
 def normals_from_depth(
     origins: Float[ArrayLike, "*V H W 3"],
     directions: Float[ArrayLike, "*V H W 3"],

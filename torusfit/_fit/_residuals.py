@@ -43,35 +43,51 @@ def _radial_gap(torus: Torus, p):
     return jnp.where(pos, n * (1 - jax.lax.rsqrt(jnp.where(pos, q, 1))), -torus.r1)
 
 
-def _closest_approach(torus: Torus, o, d, t0, n_steps: int = 3):
-    """``t`` of the minimum of ``q = (rho - R)^2 / r1^2 + y^2 / r2^2`` along
-    the ray near ``t0``: Newton on ``q'`` with closed-form ``q'`` and ``q''``,
-    steps limited to the torus size."""
+def _q_slope(torus: Torus, o, d, t):
+    """``(q', q'')`` of ``q = (rho - R)^2 / r1^2 + y^2 / r2^2`` along the ray
+    at ``t``, in closed form, and the step limit (the torus size in ``t``)."""
     A = torus.axis / jnp.linalg.norm(torus.axis)
     Q = o - torus.center
     v = d @ A
     dp = d - v[..., None] * A
     a = jnp.sum(dp * dp, -1)
-    size = (torus.R + jnp.maximum(torus.r1, torus.r2)) * jax.lax.rsqrt(jnp.sum(d * d, -1))
     k1, k2 = 1 / torus.r1**2, 1 / torus.r2**2
-    t = t0
+    P = Q + t[..., None] * d
+    y = P @ A
+    Pp = P - y[..., None] * A
+    rho2 = jnp.sum(Pp * Pp, -1)
+    pos = rho2 > 0
+    inv_rho = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, rho2, 1)), 0)
+    rho = rho2 * inv_rho
+    drho = jnp.sum(Pp * dp, -1) * inv_rho
+    d2rho = (a - drho * drho) * inv_rho
+    w = rho - torus.R
+    q1 = 2 * (k1 * w * drho + k2 * y * v)
+    q2 = 2 * (k1 * (drho * drho + w * d2rho) + k2 * v * v)
+    size = (torus.R + jnp.maximum(torus.r1, torus.r2)) * jax.lax.rsqrt(jnp.sum(d * d, -1))
+    return q1, q2, size
+
+
+def _newton_step(q1, q2, size):
+    ok = q2 > 0
+    return jnp.clip(jnp.where(ok, -q1 / jnp.where(ok, q2, 1), 0), -size, size)
+
+
+def _closest_approach(torus: Torus, o, d, t0, n_steps: int = 3):
+    """``t`` of the minimum of ``q`` along the ray near ``t0``: Newton on
+    ``q'``, steps limited to the torus size.
+
+    The iterations run without derivatives; one last step, differentiated
+    with ``q''`` held fixed, carries them: at the stationary point that is
+    the implicit function theorem's ``dt = -dq'/dtheta / q''``, at the cost
+    of one evaluation rather than ``n_steps`` (the Jacobian is built in
+    forward mode, one tangent per parameter)."""
+    frozen, o0, d0 = jax.lax.stop_gradient((torus, o, d))
+    t = jax.lax.stop_gradient(t0)
     for _ in range(n_steps):
-        P = Q + t[..., None] * d
-        y = P @ A
-        Pp = P - y[..., None] * A
-        rho2 = jnp.sum(Pp * Pp, -1)
-        pos = rho2 > 0
-        inv_rho = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, rho2, 1)), 0)
-        rho = rho2 * inv_rho
-        drho = jnp.sum(Pp * dp, -1) * inv_rho
-        d2rho = (a - drho * drho) * inv_rho
-        w = rho - torus.R
-        q1 = 2 * (k1 * w * drho + k2 * y * v)
-        q2 = 2 * (k1 * (drho * drho + w * d2rho) + k2 * v * v)
-        ok = q2 > 0
-        step = jnp.where(ok, -q1 / jnp.where(ok, q2, 1), 0)
-        t = t + jnp.clip(step, -size, size)
-    return t
+        t = t + _newton_step(*_q_slope(frozen, o0, d0, t))
+    q1, q2, size = _q_slope(torus, o, d, t)
+    return t + _newton_step(q1, jax.lax.stop_gradient(q2), jax.lax.stop_gradient(size))
 
 
 def depth_residuals(

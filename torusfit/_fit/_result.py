@@ -15,12 +15,17 @@ FLAG_DEGENERATE_START = 2
 FLAG_ILL_CONDITIONED = 4
 FLAG_FEW_INLIERS = 8
 FLAG_NOT_FINITE = 16
+FLAG_MISMATCH = 32
 _FLAG_MESSAGES = {
     FLAG_TOO_FEW: "fewer than 50 valid measurements",
     FLAG_DEGENERATE_START: "the data does not look like a torus (the automatic start is degenerate)",
     FLAG_ILL_CONDITIONED: "the parameters are not determined by the data (a plane, sphere or cylinder?)",
     FLAG_FEW_INLIERS: "fewer than half of the measurements are inliers",
     FLAG_NOT_FINITE: "non-finite result",
+    FLAG_MISMATCH: (
+        "the residuals are several times the depth noise between neighbouring pixels: "
+        "the fitted torus does not explain the data (a wrong start?)"
+    ),
 }
 
 
@@ -91,16 +96,16 @@ class FitResult(eqx.Module):
         names = self.names
         rows = [("cx", t.center[0]), ("cy", t.center[1]), ("cz", t.center[2])]
         lines = [f"torusfit {self.model} fit: converged={bool(self.converged)} ({self.message})",
-                 f"  {'parameter':<10}{'value':>16}{'std. error':>14}"]
+                 f"  {'parameter':<14}{'value':>16}{'std. error':>14}"]
         for (name, value), err in zip(rows, se[:3]):
-            lines.append(f"  {name:<10}{float(value):>16.6g}{err:>14.3g}")
+            lines.append(f"  {name:<14}{float(value):>16.6g}{err:>14.3g}")
         for i, c in enumerate("xyz"):
-            lines.append(f"  {'axis_' + c:<10}{float(t.axis[i]):>16.6g}{'':>14}")
+            lines.append(f"  {'axis_' + c:<14}{float(t.axis[i]):>16.6g}{'':>14}")
         for name, err in zip(names[3:5], se[3:5]):
-            lines.append(f"  {name + ' (rad)':<10}{'':>16}{err:>14.3g}")
+            lines.append(f"  {name + ' (rad)':<14}{'':>16}{err:>14.3g}")
         radii = [("R", t.R), ("r1", t.r1)] + ([("r2", t.r2)] if self.model == "elliptical" else [])
         for (name, value), err in zip(radii, se[5:]):
-            lines.append(f"  {name:<10}{float(value):>16.6g}{err:>14.3g}")
+            lines.append(f"  {name:<14}{float(value):>16.6g}{err:>14.3g}")
         n_in = int(np.sum(np.asarray(self.inliers)))
         lines.append(
             f"  rms {float(self.rms):.3g}, noise scale {float(self.scale):.3g}, inliers {n_in} "
