@@ -7,8 +7,11 @@ smooth continuation ``(t_closest - t_measured) + gap / |d|``: ``t_closest``
 is where the ray comes closest to the surface (the minimum of the implicit
 function along it) and ``gap`` the signed distance from there to the surface;
 at tangency ``gap = 0`` and ``t_closest = t_hit``, so the two pieces join and
-early iterates keep their data. No NaN reaches the solver: invalid rays and
-degenerate lanes give a zero residual with zero derivatives.
+early iterates keep their data. The model depth is that of the model's first
+crossing beyond one tube radius in front of the measured point, not the
+first crossing of all: a full-torus model of a torus segment then is not
+shadowed by its own missing part. No NaN reaches the solver: invalid rays
+and degenerate lanes give a zero residual with zero derivatives.
 """
 
 from __future__ import annotations
@@ -102,7 +105,12 @@ def depth_residuals(
     t_safe = jnp.where(valid, depth, 1)
     o = jnp.where(valid[:, None], origins, 0)
     d = jnp.where(valid[:, None], directions, 1)
-    h = intersect(torus, o, d)
+    # The model's first crossing after a tube radius in front of the
+    # measurement: parts of the model further in front (the missing part of
+    # a segment's ring, seen through) do not shadow the measured surface.
+    tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2))
+    t_min = jnp.maximum(t_safe - tube / jnp.linalg.norm(d, axis=-1), 0)
+    h = intersect(torus, o, d, t_min=t_min)
     hit_res = jnp.where(h.hit, h.t, t_safe) - t_safe
     t_c = _closest_approach(torus, o, d, t_safe)
     p_c = o + t_c[:, None] * d

@@ -4,9 +4,10 @@ Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
 
 1. A robust solve from the start, with the noise scale from the start's
    residuals (MAD).
-2. The same solve again with the axis basis re-centred at that solution and
-   the scale re-estimated from its residuals (one ``fori_loop`` over the two
-   passes, so the solver is compiled once).
+2. The same solve again with the axis basis re-centred at that solution,
+   without the gross outliers of that solution (beyond ``REJECT`` robust
+   standard deviations) and the scale re-estimated from the rest (one
+   ``fori_loop`` over the two passes, so the solver is compiled once).
 3. Uncertainty: the exact Jacobian of the raw residuals over the inliers at
    the solution, in the reporting basis (see :class:`FitResult`).
 """
@@ -34,6 +35,9 @@ from ._result import (
 SOLVERS = ("levenberg-marquardt", "dogleg", "gauss-newton")
 BACKENDS = ("optimistix", "jaxopt")
 MIN_VALID = 50
+# The second pass keeps the residuals within this many robust standard
+# deviations, as do the reported inliers.
+REJECT = 3.0
 # Huber's and Cauchy's tuning constants (95% efficiency at the normal).
 _TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
 
@@ -153,10 +157,16 @@ def fit_core(
     # first from the start, with the noise scale of the start's residuals;
     # the second with the axis basis re-centred at the first's solution and
     # the scale re-estimated there.
-    def one_pass(_, carry):
+    def one_pass(i, carry):
         current, _, steps = carry
-        delta = scale_of(current, data, valid)
-        theta, status, k = solve(_params.to_theta(current, elliptical), current.axis, data, valid, delta)
+        # The second pass drops gross outliers (beyond REJECT robust standard
+        # deviations of the first pass's solution): Huber's loss gives them a
+        # constant pull, which biases a fit with 10-30% of them.
+        r = resid(current, *data, valid)
+        keep = jnp.abs(r) <= REJECT * jnp.maximum(mad_scale(r, valid), 1e-7 * (current.R + current.r1))
+        mask = jnp.where(i == 0, valid, valid & keep)
+        delta = scale_of(current, data, mask)
+        theta, status, k = solve(_params.to_theta(current, elliptical), current.axis, data, mask, delta)
         new = _params.from_theta(theta, current.axis, elliptical)
         return new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32)
 
@@ -169,7 +179,7 @@ def fit_core(
     # 3. Inliers, noise scale, covariance in the reporting basis.
     r = resid(torus, *data, valid)
     sigma_mad = mad_scale(r, valid)
-    inliers = valid & (jnp.abs(r) <= 3 * jnp.maximum(sigma_mad, 1e-7 * (torus.R + torus.r1)))
+    inliers = valid & (jnp.abs(r) <= REJECT * jnp.maximum(sigma_mad, 1e-7 * (torus.R + torus.r1)))
     if loss == "linear":
         inliers = valid
     n_in = jnp.sum(inliers)
