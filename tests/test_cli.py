@@ -328,9 +328,12 @@ def test_bench_bad_arguments(argv, message, capsys):
 
 def test_cache_dir(monkeypatch, tmp_path):
     monkeypatch.delenv("TORUSFIT_CACHE_DIR", raising=False)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert cli.cache_dir() == tmp_path / "torusfit" / "jax"
     monkeypatch.delenv("XDG_CACHE_HOME")
     assert cli.cache_dir() == Path.home() / ".cache" / "torusfit" / "jax"
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "j"))
+    assert cli.cache_dir() == tmp_path / "j"
     monkeypatch.setenv("TORUSFIT_CACHE_DIR", str(tmp_path / "c"))
     assert cli.cache_dir() == tmp_path / "c"

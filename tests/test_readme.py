@@ -72,3 +72,25 @@ def test_readme_set_up_names_an_existing_example():
     for cmd in commands(fenced_blocks("bash")[0][1]):
         for script in re.findall(r"examples/\S+\.py", cmd):
             assert (ROOT / script).is_file(), script
+
+
+def test_readme_command_block_runs(tmp_path):
+    """The ``torusfit`` command block runs as written, in an empty folder."""
+    blocks = [code for _, code in fenced_blocks("bash") if "torusfit synth" in code]
+    assert blocks, "README.md has no ```bash block of the torusfit command"
+    # The console script sits beside this interpreter; the session's shared
+    # compilation cache (conftest) is inherited through the environment.
+    env = dict(os.environ, PATH=os.pathsep.join([os.path.dirname(sys.executable), os.environ["PATH"]]))
+    proc = subprocess.run(
+        ["bash", "-euo", "pipefail", "-c", blocks[0]], cwd=tmp_path, env=env,
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, f"README command block failed:\n{proc.stderr[-6000:]}"
+    lines = (tmp_path / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 2 and all(json.loads(x)["status"]["converged"] for x in lines)
+    assert len(list((tmp_path / "meshes").glob("*.ply"))) == 2
+    assert len(list((tmp_path / "reports").glob("*.png"))) == 2
+    import numpy as np
+
+    with np.load(tmp_path / "hits.npz") as hits:
+        assert hits["t"].shape == (1000,) and hits["point"].shape == (1000, 3)

@@ -2,7 +2,8 @@
 
 ``torusfit --help`` lists the subcommands; each has its own ``--help``. The
 command keeps a persistent JAX compilation cache (``$TORUSFIT_CACHE_DIR``, or
-``$XDG_CACHE_HOME/torusfit/jax``, by default ``~/.cache/torusfit/jax``) so that
+JAX's ``$JAX_COMPILATION_CACHE_DIR``, or ``$XDG_CACHE_HOME/torusfit/jax``, by
+default ``~/.cache/torusfit/jax``) so that
 a second run skips most of the compilation; ``--no-cache`` turns it off. The
 library itself never sets it: that is the application's choice.
 """
@@ -42,12 +43,14 @@ _HIT_KEYS = ("t", "hit", "point", "normal")
 def cache_dir() -> Path:
     """Where the command keeps JAX's compilation cache.
 
-    ``$TORUSFIT_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/torusfit/jax``
-    (``~/.cache/torusfit/jax`` when ``XDG_CACHE_HOME`` is unset).
+    ``$TORUSFIT_CACHE_DIR`` if set, else JAX's own ``$JAX_COMPILATION_CACHE_DIR``
+    if set, else ``$XDG_CACHE_HOME/torusfit/jax`` (``~/.cache/torusfit/jax``
+    when ``XDG_CACHE_HOME`` is unset).
     """
-    env = os.environ.get("TORUSFIT_CACHE_DIR")
-    if env:
-        return Path(env).expanduser()
+    for name in ("TORUSFIT_CACHE_DIR", "JAX_COMPILATION_CACHE_DIR"):
+        env = os.environ.get(name)
+        if env:
+            return Path(env).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base).expanduser() / "torusfit" / "jax"
 

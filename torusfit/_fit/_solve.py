@@ -159,12 +159,14 @@ def fit_core(
     # the scale re-estimated there.
     def one_pass(i, carry):
         current, _, steps = carry
-        # The second pass drops gross outliers (beyond REJECT robust standard
-        # deviations of the first pass's solution): Huber's loss gives them a
-        # constant pull, which biases a fit with 10-30% of them.
+        # With a robust loss the second pass drops gross outliers (beyond
+        # REJECT robust standard deviations of the first pass's solution):
+        # Huber's loss gives them a constant pull, which biases a fit with
+        # 10-30% of them. (The fit is then piecewise smooth in the data.)
         r = resid(current, *data, valid)
         keep = jnp.abs(r) <= REJECT * jnp.maximum(mad_scale(r, valid), 1e-7 * (current.R + current.r1))
-        mask = jnp.where(i == 0, valid, valid & keep)
+        # The linear loss is plain least squares: it keeps every measurement.
+        mask = valid if loss == "linear" else jnp.where(i == 0, valid, valid & keep)
         delta = scale_of(current, data, mask)
         theta, status, k = solve(_params.to_theta(current, elliptical), current.axis, data, mask, delta)
         new = _params.from_theta(theta, current.axis, elliptical)
