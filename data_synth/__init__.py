@@ -28,6 +28,7 @@ from ._presets import (
     random_scene as random_scene,
     tyre as tyre,
 )
+from ._errors import errors as errors, format_errors as format_errors
 from ._render import render as render, render_clean as render_clean
 from ._scene import (
     Box as Box,

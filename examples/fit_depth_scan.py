@@ -4,7 +4,6 @@ Run: python examples/fit_depth_scan.py [--seed N] [--model circular|elliptical]
 """
 
 import argparse
-import math
 
 import numpy as np
 
@@ -26,14 +25,8 @@ def main(argv=None):
     result = torusfit.fit_scan(scan, model=args.model)
     result.summary()
 
-    truth, fitted = scan.truth, result.torus
-    size = float(truth.R + max(truth.r1, truth.r2))
-    cos = abs(float(np.dot(np.asarray(fitted.axis), np.asarray(truth.axis))))
     print("errors against the truth:")
-    print(f"  centre {float(np.linalg.norm(fitted.center - truth.center)) / size:.2e} of the size, "
-          f"axis {math.degrees(math.acos(min(1.0, cos))):.3f} deg, "
-          f"R {abs(float(fitted.R / truth.R) - 1):.2e}, r1 {abs(float(fitted.r1 / truth.r1) - 1):.2e} "
-          f"(relative)")
+    print("  " + data_synth.format_errors(data_synth.errors(result.torus, scan.truth)))
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ Run: python examples/multiview_fit.py [--seed N] [--views V]
 """
 
 import argparse
-import math
 
 import numpy as np
 
@@ -41,14 +40,8 @@ def main(argv=None):
     result = torusfit.fit(o, d, scan.depth, model="elliptical")
     result.summary()
 
-    fitted = result.torus
-    size = float(truth.R + max(truth.r1, truth.r2))
-    cos = abs(float(np.dot(np.asarray(fitted.axis), np.asarray(truth.axis))))
     print("errors against the truth:")
-    print(f"  centre {float(np.linalg.norm(fitted.center - truth.center)) / size:.2e} of the size, "
-          f"axis {math.degrees(math.acos(min(1.0, cos))):.3f} deg, "
-          f"R {abs(float(fitted.R / truth.R) - 1):.2e}, r1 {abs(float(fitted.r1 / truth.r1) - 1):.2e}, "
-          f"r2 {abs(float(fitted.r2 / truth.r2) - 1):.2e} (relative)")
+    print("  " + data_synth.format_errors(data_synth.errors(result.torus, scan.truth)))
     inliers = np.asarray(result.inliers)  # (V, H, W), like the depth
     for v in range(scan.num_views):
         n = int(np.isfinite(scan.depth[v]).sum())

@@ -301,16 +301,8 @@ FAMILIES = {
 
 
 def errors(fitted, truth) -> dict:
-    """Relative errors: centre / size, axis in degrees, ``R``, ``r1``, ``r2`` relative."""
-    size = float(truth.R + max(truth.r1, truth.r2))
-    cos = abs(float(np.dot(np.asarray(fitted.axis), np.asarray(truth.axis))))
-    return dict(
-        center=float(np.linalg.norm(np.asarray(fitted.center) - np.asarray(truth.center))) / size,
-        axis=math.degrees(math.acos(min(1.0, cos))),
-        R=abs(float(fitted.R / truth.R) - 1),
-        r1=abs(float(fitted.r1 / truth.r1) - 1),
-        r2=abs(float(fitted.r2 / truth.r2) - 1),
-    )
+    """Relative errors (absolute values): :func:`data_synth.errors`."""
+    return {k: abs(v) for k, v in data_synth.errors(fitted, truth).items()}
 
 
 def _full(truth) -> torusfit.Torus:
