@@ -416,7 +416,7 @@ def _raycast(args) -> int:
 
 # ---------------------------------------------------------------------------- bench
 
-_BENCH_QUICK = {"intersect": ["--quick"], "fit": ["--n", "2"]}
+_BENCH_QUICK = {"intersect": ["--quick"], "fit": ["--quick"]}
 
 
 def _bench(args) -> int:

@@ -8,9 +8,10 @@ is where the ray comes closest to the surface (the minimum of the implicit
 function along it) and ``gap`` the signed distance from there to the surface;
 at tangency ``gap = 0`` and ``t_closest = t_hit``, so the two pieces join and
 early iterates keep their data. The model depth is that of the model's first
-crossing beyond one tube radius in front of the measured point, not the
-first crossing of all: a full-torus model of a torus segment then is not
-shadowed by its own missing part. No NaN reaches the solver: invalid rays
+entry (a crossing into the solid) beyond one tube radius in front of the
+measured point, not the first crossing of all: a full-torus model of a torus
+segment then is not shadowed by its own missing part, and its back walls do
+not explain outliers behind the surface. No NaN reaches the solver: invalid rays
 and degenerate lanes give a zero residual with zero derivatives.
 """
 
@@ -108,9 +109,16 @@ def depth_residuals(
     # The model's first crossing after a tube radius in front of the
     # measurement: parts of the model further in front (the missing part of
     # a segment's ring, seen through) do not shadow the measured surface.
-    tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2))
-    t_min = jnp.maximum(t_safe - tube / jnp.linalg.norm(d, axis=-1), 0)
+    tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) / jnp.linalg.norm(d, axis=-1)
+    t_min = jnp.maximum(t_safe - tube, 0)
     h = intersect(torus, o, d, t_min=t_min)
+    # A sensor sees where a ray enters the solid. A crossing where it leaves
+    # (the back of a tube: the window began inside it) would let the model's
+    # back walls explain outliers behind the surface, and fatten the tube to
+    # do so; the next crossing is the entry to use.
+    leaving = h.hit & (jnp.sum(h.normal * d, -1) > 0)
+    h_next = intersect(torus, o, d, t_min=jnp.where(leaving, h.t + 1e-3 * tube, t_min))
+    h = jax.tree.map(lambda a, b: jnp.where(leaving.reshape(leaving.shape + (1,) * (a.ndim - 1)), b, a), h, h_next)
     hit_res = jnp.where(h.hit, h.t, t_safe) - t_safe
     t_c = _closest_approach(torus, o, d, t_safe)
     p_c = o + t_c[:, None] * d
