@@ -529,7 +529,7 @@ def _parser() -> argparse.ArgumentParser:
         "bench", help="run the benchmarks (intersect, fit; both, quick, by default)",
         usage=f"{PROG} bench [-h] [intersect|fit] [ARGS ...]",
         description="Run torusfit's benchmarks, which print markdown tables. With no TARGET, "
-                    "both with quick settings (intersect --quick, then fit --n 2); 'torusfit bench TARGET "
+                    "both with quick settings (intersect --quick, then fit --quick); 'torusfit bench TARGET "
                     "--help' shows a benchmark's own options. No compilation cache: the "
                     "benchmarks time compilation themselves.",
     )
