@@ -439,6 +439,9 @@ def _sharded_kernel(mesh, has_segment):
 _TILE = 8192
 
 
+# Jitted so that eager calls compile once per shape: lax.map over a fresh
+# closure would otherwise be traced and compiled anew on every call.
+@functools.partial(jax.jit, static_argnums=(0, 1))
 def _tiled_hit(shape, n, args):
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
     nb = -(-n // _TILE)
