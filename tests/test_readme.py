@@ -87,7 +87,11 @@ def test_readme_command_block_runs(tmp_path):
     )
     assert proc.returncode == 0, f"README command block failed:\n{proc.stderr[-6000:]}"
     lines = (tmp_path / "results.jsonl").read_text().splitlines()
-    assert len(lines) == 2 and all(json.loads(x)["status"]["converged"] for x in lines)
+    # Wiring, not fit quality (tests/test_fit.py and tests/test_cli.py check
+    # that): a record per scan, each with its status, mesh and report.
+    records = [json.loads(x) for x in lines]
+    assert len(records) == 2 and all(isinstance(r["status"]["converged"], bool) for r in records)
+    assert all(r["file"].endswith(".npz") and "R" in r["torus"] for r in records)
     assert len(list((tmp_path / "meshes").glob("*.ply"))) == 2
     assert len(list((tmp_path / "reports").glob("*.png"))) == 2
     import numpy as np
