@@ -111,20 +111,21 @@ def depth_residuals(
     # a segment's ring, seen through) do not shadow the measured surface.
     tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) / jnp.linalg.norm(d, axis=-1)
     t_min = jnp.maximum(t_safe - tube, 0)
-    h = intersect(torus, o, d, t_min=t_min)
+    first = intersect(torus, o, d, t_min=t_min)
     # A sensor sees where a ray enters the solid. A crossing where it leaves
     # (the back of a tube: the window began inside it) would let the model's
     # back walls explain outliers behind the surface, and fatten the tube to
     # do so; the next crossing is the entry to use.
-    leaving = h.hit & (jnp.sum(h.normal * d, -1) > 0)
-    h_next = intersect(torus, o, d, t_min=jnp.where(leaving, h.t + 1e-3 * tube, t_min))
-    h = jax.tree.map(lambda a, b: jnp.where(leaving.reshape(leaving.shape + (1,) * (a.ndim - 1)), b, a), h, h_next)
-    hit_res = jnp.where(h.hit, h.t, t_safe) - t_safe
+    leaving = first.hit & (jnp.sum(first.normal * d, -1) > 0)
+    entry = intersect(torus, o, d, t_min=jnp.where(leaving, first.t + 1e-3 * tube, t_min))
+    hit = jnp.where(leaving, entry.hit, first.hit)
+    t_hit = jnp.where(leaving, entry.t, first.t)
+    hit_res = jnp.where(hit, t_hit, t_safe) - t_safe
     t_c = _closest_approach(torus, o, d, t_safe)
     p_c = o + t_c[:, None] * d
     gap = _radial_gap(torus, p_c) / jnp.linalg.norm(d, axis=-1)
     miss_res = (t_c - t_safe) + gap
-    r = jnp.where(h.hit, hit_res, miss_res)
+    r = jnp.where(hit, hit_res, miss_res)
     return jnp.where(valid & jnp.isfinite(r), r, 0)
 
 

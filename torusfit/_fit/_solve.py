@@ -141,12 +141,14 @@ def fit_core(
     n_valid = jnp.sum(valid)
     resid = _residual_fn(kind)
 
-    def scale_of(torus, data, mask):
+    def robust_sigma(torus, r, mask):
+        """MAD scale of the residuals ``r`` over ``mask``, floored at 1e-7 of the size."""
+        return jnp.maximum(mad_scale(r, mask), 1e-7 * (torus.R + torus.r1))
+
+    def scale_of(torus, r, mask):
         if loss_scale is not None:
             return jnp.asarray(loss_scale, dtype)
-        sigma = mad_scale(resid(torus, *data, mask), mask)
-        floor = 1e-7 * (torus.R + torus.r1)
-        return _TUNING[loss] * jnp.maximum(sigma, floor)
+        return _TUNING[loss] * robust_sigma(torus, r, mask)
 
     solve = functools.partial(
         _solve, kind=kind, elliptical=elliptical, loss=loss, solver=solver, backend=backend,
@@ -164,10 +166,10 @@ def fit_core(
         # Huber's loss gives them a constant pull, which biases a fit with
         # 10-30% of them. (The fit is then piecewise smooth in the data.)
         r = resid(current, *data, valid)
-        keep = jnp.abs(r) <= REJECT * jnp.maximum(mad_scale(r, valid), 1e-7 * (current.R + current.r1))
+        keep = jnp.abs(r) <= REJECT * robust_sigma(current, r, valid)
         # The linear loss is plain least squares: it keeps every measurement.
         mask = valid if loss == "linear" else jnp.where(i == 0, valid, valid & keep)
-        delta = scale_of(current, data, mask)
+        delta = scale_of(current, r, mask)
         theta, status, k = solve(_params.to_theta(current, elliptical), current.axis, data, mask, delta)
         new = _params.from_theta(theta, current.axis, elliptical)
         return new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32)
@@ -180,8 +182,7 @@ def fit_core(
 
     # 3. Inliers, noise scale, covariance in the reporting basis.
     r = resid(torus, *data, valid)
-    sigma_mad = mad_scale(r, valid)
-    inliers = valid & (jnp.abs(r) <= REJECT * jnp.maximum(sigma_mad, 1e-7 * (torus.R + torus.r1)))
+    inliers = valid & (jnp.abs(r) <= REJECT * robust_sigma(torus, r, valid))
     if loss == "linear":
         inliers = valid
     n_in = jnp.sum(inliers)
