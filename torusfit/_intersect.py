@@ -263,17 +263,6 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     return t_best
 
 
-def _implicit(C, A, R, r1, r2, o, d, t):
-    """``G = (rho - R)^2 / r1^2 + y^2 / r2^2 - 1`` at ``o + t d`` (world frame)."""
-    A = A / jnp.linalg.norm(A, axis=-1, keepdims=True)
-    P = o - C + t[..., None] * d
-    y = jnp.sum(P * A, -1)
-    Dp = P - y[..., None] * A
-    rho2 = jnp.sum(Dp * Dp, -1)
-    rho = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1))
-    return (rho - R) ** 2 / r1**2 + (y / r2) ** 2 - 1
-
-
 @jax.custom_jvp
 def _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     return _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment)
@@ -281,22 +270,44 @@ def _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment):
 
 @_hit_t.defjvp
 def _hit_t_jvp(primals, tangents):
+    """The implicit function theorem, ``dt = -dG / (dG/dt)``, with
+    ``G = (rho - R)^2 / r1^2 + y^2 / r2^2 - 1`` at ``P = o - C + t d`` in the
+    world frame (``y = P.A``, ``D = P - y A``, ``rho = |D|``, ``A`` the unit axis):
+
+        dG = 2 w (drho - dR) / r1^2 - 2 w^2 dr1 / r1^3 + 2 y dy / r2^2 - 2 y^2 dr2 / r2^3
+
+    with ``w = rho - R``, ``dP = do - dC + t dd``, ``dA = (dA_raw - (A.dA_raw) A) / |A_raw|``,
+    ``dy = dP.A + P.dA`` and ``drho = (D.dP - y D.dA) / rho``. Written out on x/y/z
+    components (XLA on CPU runs those faster than reductions over an axis of 3);
+    the primal quantities do not depend on the tangent, so ``jacfwd`` forms them once.
+    """
     C, A, R, r1, r2, o, d, t_min, t_max, segment = primals
     dC, dA, dR, dr1, dr2, do, dd_, _, _, _ = tangents
     t = _hit_t(*primals)
     hit = jnp.isfinite(t)
-    hit3 = hit[..., None]
     # Masked lanes get harmless finite values, so reverse mode never meets
     # 0 * inf there (the double-where trick).
     ts = jnp.where(hit, t, 0)
-    os_ = jnp.where(hit3, o, 0)
-    ds_ = jnp.where(hit3, d, 1)
-    do = jnp.where(hit3, do, 0)
-    dd_ = jnp.where(hit3, dd_, 0)
-    _, dG = jax.jvp(
-        _implicit, (C, A, R, r1, r2, os_, ds_, ts), (dC, dA, dR, dr1, dr2, do, dd_, jnp.zeros_like(ts))
-    )
-    _, dGdt = jax.jvp(lambda tt: _implicit(C, A, R, r1, r2, os_, ds_, tt), (ts,), (jnp.ones_like(ts),))
+    C, A, o, d, dC, dA, do, dd_ = map(_unstack, (C, A, o, d, dC, dA, do, dd_))
+    o = tuple(jnp.where(hit, x, 0) for x in o)
+    d = tuple(jnp.where(hit, x, 1) for x in d)
+    an = jnp.sqrt(_dot(A, A))
+    A = tuple(ai / an for ai in A)
+    P = tuple((oi - ci) + ts * di for oi, ci, di in zip(o, C, d))
+    y = _dot(P, A)
+    D = _axpy(-y, A, P)
+    rho2 = _dot(D, D)
+    pos = rho2 > 0
+    inv_rho = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, rho2, 1)), 0)
+    w = rho2 * inv_rho - R
+    k1, k2 = 1 / (r1 * r1), 1 / (r2 * r2)
+    dGdt = 2 * (k1 * w * _dot(D, d) * inv_rho + k2 * y * _dot(A, d))
+
+    dP = tuple(jnp.where(hit, doi - dci + ts * ddi, 0) for doi, dci, ddi in zip(do, dC, dd_))
+    dAn = tuple(x / an for x in _axpy(-_dot(A, dA), A, dA))
+    dy = _dot(dP, A) + _dot(P, dAn)
+    drho = (_dot(D, dP) - y * _dot(D, dAn)) * inv_rho
+    dG = 2 * (k1 * w * (drho - dR - w * dr1 / r1) + k2 * y * (dy - y * dr2 / r2))
     ok = hit & (dGdt != 0)
     dt = jnp.where(ok, -dG / jnp.where(ok, dGdt, 1), 0)
     return t, dt
