@@ -71,6 +71,57 @@ def test_t_range_selects_later_roots(dtype):
     assert not intersect(T, o, d, t_min=6.3).hit
 
 
+def test_entry_depth_skips_exits_against_the_reference():
+    """``entry_depth`` is the first root after ``t_min`` where the ray enters
+    the solid, by the mpmath reference's roots and the side each root leads
+    to; rays start outside, inside the tube and inside the hole."""
+    import reference
+
+    from torusfit._intersect import entry_depth
+
+    rng = np.random.default_rng(7)
+    R, r1, r2 = 1.0, 0.3, 0.45
+    T = Torus(np.zeros(3), np.array([0.2, -0.1, 1.0]), R, r1, r2)
+    A = np.asarray(T.axis, np.float64)
+    n = 120
+    o = rng.normal(size=(n, 3)) * np.array([1.0, 1.0, 0.3])
+    # Half start inside the tube: near its centre circle.
+    phi = rng.uniform(0, 2 * np.pi, n // 2)
+    e1 = np.cross(A, [1.0, 0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(A, e1)
+    o[: n // 2] = R * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2) + 0.1 * rng.normal(size=(n // 2, 3))
+    d = rng.normal(size=(n, 3))
+    d[: n // 4] = -o[: n // 4] + 0.2 * rng.normal(size=(n // 4, 3))  # across the hole
+    t_min = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(0, 1, n))
+    got = np.asarray(entry_depth(T, o.astype(np.float32), d.astype(np.float32), t_min=t_min.astype(np.float32)))
+
+    def inside(p):
+        y = p @ A
+        rho = np.linalg.norm(p - y * A)
+        return (rho - R) ** 2 / r1**2 + y**2 / r2**2 < 1
+
+    entries = 0
+    for i in range(n):
+        o32, d32 = o[i].astype(np.float32).astype(float), d[i].astype(np.float32).astype(float)
+        tm = float(np.float32(t_min[i]))
+        ref = reference.first_hit(np.zeros(3), np.asarray(T.axis, float), R, r1, r2, o32, d32)
+        roots = sorted(t for t in ref.all_roots if t > tm)
+        state = inside(o32 + tm * d32)
+        want = math.inf
+        for t in roots:
+            if not state:
+                want = t
+                break
+            state = not state
+        entries += math.isfinite(want) and want != (roots[0] if roots else None)
+        if math.isinf(want):
+            assert math.isinf(got[i]), i
+        else:
+            assert abs(got[i] - want) <= 2e-6 * (1 + abs(want) * np.linalg.norm(d32)), (i, got[i], want)
+    assert entries >= 5  # rays whose first crossing is an exit were in the sample
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_segment_returns_first_root_in_range(dtype):
     # Quarter torus in the first quadrant (from +x, 90 degrees about +z).

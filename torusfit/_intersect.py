@@ -83,8 +83,9 @@ def _iterations(dtype) -> tuple[int, int, int]:
     return (5, 5, 2) if jnp.finfo(dtype).bits <= 32 else (7, 7, 3)
 
 
-def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
-    """The primal kernel: ``t`` of the first hit, ``inf`` where there is none."""
+def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
+    """The primal kernel: ``t`` of the first hit, ``inf`` where there is none.
+    With ``entry_only`` only roots where the ray enters the solid count."""
     dtype = o.dtype
     eps = jnp.finfo(dtype).eps
     n_crit, n_quartic, n_h = _iterations(dtype)
@@ -198,6 +199,8 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
 
     neg = [g_only(x) < 0 for x in xs]
     change = [neg[i] != neg[i + 1] for i in range(len(xs) - 1)]
+    if entry_only:
+        change = [ch & neg[i + 1] for i, ch in enumerate(change)]
 
     def polish(xl, xr, m_right):
         # Start from the quartic's second-order Taylor model at the piece's
@@ -263,13 +266,13 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment):
     return t_best
 
 
-@jax.custom_jvp
-def _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment):
-    return _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment)
+@functools.partial(jax.custom_jvp, nondiff_argnums=(10,))
+def _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
+    return _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only)
 
 
 @_hit_t.defjvp
-def _hit_t_jvp(primals, tangents):
+def _hit_t_jvp(entry_only, primals, tangents):
     """The implicit function theorem, ``dt = -dG / (dG/dt)``, with
     ``G = (rho - R)^2 / r1^2 + y^2 / r2^2 - 1`` at ``P = o - C + t d`` in the
     world frame (``y = P.A``, ``D = P - y A``, ``rho = |D|``, ``A`` the unit axis):
@@ -283,7 +286,7 @@ def _hit_t_jvp(primals, tangents):
     """
     C, A, R, r1, r2, o, d, t_min, t_max, segment = primals
     dC, dA, dR, dr1, dr2, do, dd_, _, _, _ = tangents
-    t = _hit_t(*primals)
+    t = _hit_t(*primals, entry_only)
     hit = jnp.isfinite(t)
     # Masked lanes get harmless finite values, so reverse mode never meets
     # 0 * inf there (the double-where trick).
@@ -342,10 +345,39 @@ def _point_normal(C, A, R, r1, r2, o, d, t, hit):
     return point, normal
 
 
-def _check_rays(origins, directions):
+def _check_rays(origins, directions, caller="intersect"):
     for name, x in (("origins", origins), ("directions", directions)):
         if jnp.shape(x)[-1:] != (3,):
-            raise ValueError(f"intersect: {name} must have shape (..., 3), got {jnp.shape(x)}")
+            raise ValueError(f"{caller}: {name} must have shape (..., 3), got {jnp.shape(x)}")
+
+
+def _prepare(torus, origins, directions, t_min, t_max, caller):
+    """Checked rays and torus fields in one floating dtype, and the broadcast batch shape."""
+    _check_rays(origins, directions, caller)
+    segment = None
+    leaves = [torus.center, torus.axis, torus.R, torus.r1, torus.r2, origins, directions]
+    if torus.sweep is not None:
+        leaves += [torus.ref_dir, torus.sweep]
+    dtype = jnp.result_type(*leaves, jnp.float32)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    C, A, R, r1, r2 = map(cast, (torus.center, torus.axis, torus.R, torus.r1, torus.r2))
+    o, d = cast(origins), cast(directions)
+    if torus.sweep is not None:
+        segment = (cast(torus.ref_dir), cast(torus.sweep))
+    try:
+        shape = jnp.broadcast_shapes(
+            o.shape[:-1], d.shape[:-1], C.shape[:-1], A.shape[:-1], R.shape, r1.shape, r2.shape,
+            jnp.shape(t_min), jnp.shape(t_max),
+        )
+    except ValueError as err:
+        raise ValueError(
+            f"{caller}: batch shapes do not broadcast: origins {o.shape}, directions {d.shape}, "
+            f"torus center {C.shape}, R {R.shape}, r1 {r1.shape}, r2 {r2.shape}"
+        ) from err
+    t_min, t_max = cast(t_min), cast(t_max)
+    return (C, A, R, r1, r2, o, d, t_min, t_max, segment), shape, leaves
 
 
 def intersect(
@@ -376,31 +408,8 @@ def intersect(
         ``t_min`` may be dropped: give secondary rays a small positive
         ``t_min``.
     """
-    _check_rays(origins, directions)
-    segment = None
-    leaves = [torus.center, torus.axis, torus.R, torus.r1, torus.r2, origins, directions]
-    if torus.sweep is not None:
-        leaves += [torus.ref_dir, torus.sweep]
-    dtype = jnp.result_type(*leaves, jnp.float32)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(float)
-    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    C, A, R, r1, r2 = map(cast, (torus.center, torus.axis, torus.R, torus.r1, torus.r2))
-    o, d = cast(origins), cast(directions)
-    if torus.sweep is not None:
-        segment = (cast(torus.ref_dir), cast(torus.sweep))
-    try:
-        shape = jnp.broadcast_shapes(
-            o.shape[:-1], d.shape[:-1], C.shape[:-1], A.shape[:-1], R.shape, r1.shape, r2.shape,
-            jnp.shape(t_min), jnp.shape(t_max),
-        )
-    except ValueError as err:
-        raise ValueError(
-            f"intersect: batch shapes do not broadcast: origins {o.shape}, directions {d.shape}, "
-            f"torus center {C.shape}, R {R.shape}, r1 {r1.shape}, r2 {r2.shape}"
-        ) from err
-    t_min, t_max = cast(t_min), cast(t_max)
-    args = (C, A, R, r1, r2, o, d, t_min, t_max, segment)
+    args, shape, leaves = _prepare(torus, origins, directions, t_min, t_max, "intersect")
+    C, A, R, r1, r2, o, d, t_min, t_max, segment = args
     n = math.prod(shape)
     shared = all(jnp.ndim(x) == (1 if x is C or x is A else 0) for x in (C, A, R, r1, r2, t_min, t_max))
     if segment is not None:
@@ -485,7 +494,7 @@ def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
     d = jnp.broadcast_to(d, shape + (3,))
     t_min = jnp.broadcast_to(t_min, shape)
     t_max = jnp.broadcast_to(t_max, shape)
-    t = _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment)
+    t = _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, False)
     hit = jnp.isfinite(t)
     ts = jnp.where(hit, t, 0)
     hit3 = hit[..., None]
@@ -493,3 +502,24 @@ def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
     point, normal = _point_normal(C, A, R, r1, r2, o, d, ts, hit)
     return Hit(t=t, hit=hit, point=point, normal=normal)
 
+
+
+def entry_depth(
+    torus: Torus,
+    origins: Float[ArrayLike, "*rays 3"],
+    directions: Float[ArrayLike, "*rays 3"],
+    *,
+    t_min: Float[ArrayLike, "*rays"] = 0.0,
+) -> Float[Array, "*rays"]:
+    """``t`` of the first point after ``t_min`` where each ray *enters* the
+    solid torus (``inf`` where none): what a depth sensor sees from a ray
+    that may start inside the tube. Crossings where the ray leaves are
+    skipped. Differentiable as :func:`intersect`'s ``t``; no tiling or
+    sharding (meant for use inside a traced fit)."""
+    args, shape, _ = _prepare(torus, origins, directions, t_min, math.inf, "entry_depth")
+    C, A, R, r1, r2, o, d, t_min, t_max, segment = args
+    o = jnp.broadcast_to(o, shape + (3,))
+    d = jnp.broadcast_to(d, shape + (3,))
+    t_min = jnp.broadcast_to(t_min, shape)
+    t_max = jnp.broadcast_to(t_max, shape)
+    return _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, True)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._distance import signed_distance
-from .._intersect import intersect
+from .._intersect import entry_depth
 from .._torus import Torus
 
 LOSSES = ("huber", "cauchy", "linear")
@@ -106,20 +106,17 @@ def depth_residuals(
     t_safe = jnp.where(valid, depth, 1)
     o = jnp.where(valid[:, None], origins, 0)
     d = jnp.where(valid[:, None], directions, 1)
-    # The model's first crossing after a tube radius in front of the
+    # The model's first entry after a tube radius in front of the
     # measurement: parts of the model further in front (the missing part of
     # a segment's ring, seen through) do not shadow the measured surface.
     tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) / jnp.linalg.norm(d, axis=-1)
     t_min = jnp.maximum(t_safe - tube, 0)
-    first = intersect(torus, o, d, t_min=t_min)
     # A sensor sees where a ray enters the solid. A crossing where it leaves
     # (the back of a tube: the window began inside it) would let the model's
     # back walls explain outliers behind the surface, and fatten the tube to
-    # do so; the next crossing is the entry to use.
-    leaving = first.hit & (jnp.sum(first.normal * d, -1) > 0)
-    entry = intersect(torus, o, d, t_min=jnp.where(leaving, first.t + 1e-3 * tube, t_min))
-    hit = jnp.where(leaving, entry.hit, first.hit)
-    t_hit = jnp.where(leaving, entry.t, first.t)
+    # do so: only entries count.
+    t_hit = entry_depth(torus, o, d, t_min=t_min)
+    hit = jnp.isfinite(t_hit)
     hit_res = jnp.where(hit, t_hit, t_safe) - t_safe
     t_c = _closest_approach(torus, o, d, t_safe)
     p_c = o + t_c[:, None] * d
