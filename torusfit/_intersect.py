@@ -66,7 +66,22 @@ class Hit(eqx.Module):
 
 
 def _unstack(x):
+    """x/y/z components of ``(..., 3)`` (a 3-tuple passes through)."""
+    if isinstance(x, tuple):
+        return x
     return x[..., 0], x[..., 1], x[..., 2]
+
+
+def _components(x):
+    """x/y/z components of ``(..., 3)`` as separate contiguous arrays.
+
+    XLA on CPU would otherwise fuse the strided slice ``x[..., i]`` into
+    every consumer, and loops with strided loads are not vectorised: the
+    kernel ran 1.7x slower that way. The barrier makes XLA materialise them.
+    """
+    if isinstance(x, tuple):
+        return x
+    return jax.lax.optimization_barrier(_unstack(x))
 
 
 def _dot(a, b):
@@ -86,12 +101,13 @@ def _iterations(dtype) -> tuple[int, int, int]:
 def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
     """The primal kernel: ``t`` of the first hit, ``inf`` where there is none.
     With ``entry_only`` only roots where the ray enters the solid count."""
-    dtype = o.dtype
+    dtype = t_min.dtype
     eps = jnp.finfo(dtype).eps
     n_crit, n_quartic, n_h = _iterations(dtype)
     inf = jnp.asarray(jnp.inf, dtype)
 
-    C, A, o, d = map(_unstack, (C, A, o, d))
+    C, A = _unstack(C), _unstack(A)
+    o, d = _components(o), _components(d)
     an = jnp.sqrt(_dot(A, A))
     A = tuple(ai / an for ai in A)
 
@@ -320,8 +336,8 @@ def _point_normal(C, A, R, r1, r2, o, d, t, hit):
     """``o + t d`` and the unit outward normal ``(1 - R/rho) D + (r1/r2)^2 y A``
     (Kahler's formula) from ``P = o - C + t d``; zeros where ``hit`` is False.
 
-    Works on x/y/z component arrays (XLA on CPU runs those faster than
-    reductions over a trailing axis of 3).
+    Works on, and returns, x/y/z component arrays (XLA on CPU runs those
+    faster than reductions over a trailing axis of 3).
     """
     C, A, o, d = map(_unstack, (C, A, o, d))
     an = jnp.sqrt(_dot(A, A))
@@ -340,8 +356,8 @@ def _point_normal(C, A, R, r1, r2, o, d, t, hit):
     good = good & (n2 > 0)
     inv_n = jax.lax.rsqrt(jnp.where(good, n2, 1))
     zero = jnp.zeros_like(t)
-    point = jnp.stack([jnp.where(hit, x, zero) for x in point], -1)
-    normal = jnp.stack([jnp.where(good, x * inv_n, zero) for x in N], -1)
+    point = tuple(jnp.where(hit, x, zero) for x in point)
+    normal = tuple(jnp.where(good, x * inv_n, zero) for x in N)
     return point, normal
 
 
@@ -468,13 +484,14 @@ def _tiled_hit(shape, n, args):
     pad = nb * _TILE - n
 
     def tiles(x):
+        # x/y/z components, each contiguous: XLA vectorises loops over those.
         x = jnp.broadcast_to(x, shape + (3,)).reshape(n, 3)
-        return jnp.pad(x, ((0, pad), (0, 0)), mode="edge").reshape(nb, _TILE, 3)
+        x = jnp.pad(x, ((0, pad), (0, 0)), mode="edge")
+        return tuple(x[:, i].reshape(nb, _TILE) for i in range(3))
 
     def one(od):
-        h = _hit((_TILE,), C, A, R, r1, r2, od[0], od[1], t_min, t_max, segment)
-        # x/y/z components out of the loop: XLA writes those faster than slabs.
-        return h.t, h.hit, _unstack(h.point), _unstack(h.normal)
+        # x/y/z components out of the loop too: XLA writes those faster than slabs.
+        return _hit_parts((_TILE,), C, A, R, r1, r2, od[0], od[1], t_min, t_max, segment)
 
     t, hit, point, normal = jax.lax.map(one, (tiles(o), tiles(d)))
 
@@ -489,19 +506,25 @@ def _tiled_hit(shape, n, args):
     )
 
 
-def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
-    o = jnp.broadcast_to(o, shape + (3,))
-    d = jnp.broadcast_to(d, shape + (3,))
+def _hit_parts(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment):
+    """``t``, ``hit`` and the point's and normal's x/y/z components of rays
+    given as x/y/z component arrays of ``shape``."""
     t_min = jnp.broadcast_to(t_min, shape)
     t_max = jnp.broadcast_to(t_max, shape)
     t = _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, False)
     hit = jnp.isfinite(t)
     ts = jnp.where(hit, t, 0)
-    hit3 = hit[..., None]
-    o, d = jnp.where(hit3, o, 0), jnp.where(hit3, d, 0)
+    o = tuple(jnp.where(hit, x, 0) for x in o)
+    d = tuple(jnp.where(hit, x, 0) for x in d)
     point, normal = _point_normal(C, A, R, r1, r2, o, d, ts, hit)
-    return Hit(t=t, hit=hit, point=point, normal=normal)
+    return t, hit, point, normal
 
+
+def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
+    o = _components(jnp.broadcast_to(o, shape + (3,)))
+    d = _components(jnp.broadcast_to(d, shape + (3,)))
+    t, hit, point, normal = _hit_parts(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment)
+    return Hit(t=t, hit=hit, point=jnp.stack(point, -1), normal=jnp.stack(normal, -1))
 
 
 def entry_depth(
@@ -518,8 +541,8 @@ def entry_depth(
     sharding (meant for use inside a traced fit)."""
     args, shape, _ = _prepare(torus, origins, directions, t_min, math.inf, "entry_depth")
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
-    o = jnp.broadcast_to(o, shape + (3,))
-    d = jnp.broadcast_to(d, shape + (3,))
+    o = _components(jnp.broadcast_to(o, shape + (3,)))
+    d = _components(jnp.broadcast_to(d, shape + (3,)))
     t_min = jnp.broadcast_to(t_min, shape)
     t_max = jnp.broadcast_to(t_max, shape)
     return _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, True)
