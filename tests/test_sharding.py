@@ -1,9 +1,8 @@
 """Rays split over several devices give the single-device results.
 
-The host CPU is split into two devices with
-``XLA_FLAGS=--xla_force_host_platform_device_count=2``, which must be set
-before JAX starts, so the checks run in a fresh interpreter and report back
-as JSON.
+The host CPU is split into two devices with ``torusfit.use_cpu_devices(2)``,
+which must run before JAX starts, so the checks run in a fresh interpreter
+and report back as JSON.
 """
 
 from __future__ import annotations
@@ -22,7 +21,14 @@ SCRIPT = textwrap.dedent(
     import jax, jax.numpy as jnp, numpy as np
     import data_synth, torusfit
 
+    torusfit.use_cpu_devices(2)
     out = {"devices": len(jax.devices())}
+    out["same_again"] = torusfit.use_cpu_devices(2)
+    try:
+        torusfit.use_cpu_devices(3)
+        out["late_change"] = "no error"
+    except RuntimeError as err:
+        out["late_change"] = str(err)
     one = jax.devices()[:1]
     rng = np.random.default_rng(0)
     tor = torusfit.Torus.circular([0.1, 0.2, 0.3], [0.2, 0.3, 1.0], 1.0, 0.3)
@@ -72,7 +78,7 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def two_devices():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
@@ -81,6 +87,9 @@ def two_devices():
 
 def test_two_host_devices(two_devices):
     assert two_devices["devices"] == 2
+    assert two_devices["same_again"] == 2
+    # Too late to change: JAX has started; the error says what to do instead.
+    assert "before any JAX computation" in two_devices["late_change"]
 
 
 def test_raycast_split_equals_one_device(two_devices):
@@ -105,3 +114,11 @@ def test_fit_split_equals_one_device(two_devices):
     assert r["stderr_rel"] <= 1e-2
     assert r["inliers_shape"] == r["depth_shape"]
     assert r["inliers_agree"] >= 0.999
+
+
+@pytest.mark.parametrize("n", [0, -1, 1.5])
+def test_use_cpu_devices_rejects_bad_counts(n):
+    import torusfit
+
+    with pytest.raises(ValueError, match="positive int"):
+        torusfit.use_cpu_devices(n)

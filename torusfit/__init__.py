@@ -2,6 +2,7 @@
 
 from ._intersect import Hit as Hit, intersect as intersect
 from ._raycast import raycast as raycast
+from ._sharding import use_cpu_devices as use_cpu_devices
 from ._torus import Torus as Torus
 from ._camera import Camera as Camera
 from . import io as io

@@ -13,13 +13,21 @@ across rays, so
 
 By default the mesh spans ``jax.devices()``: one CPU (nothing changes), all
 GPUs of a host, or, after ``jax.distributed.initialize()``, every device of a
-multi-host job. On one CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
-splits the host into ``N`` devices (set before JAX starts). With a single
-device no mesh is made and the single-device code runs unchanged.
+multi-host job. With a single device no mesh is made and the single-device
+code runs unchanged.
+
+On a CPU, JAX makes one device, and XLA runs a loop (the intersector's loop
+over tiles of rays) on one core of it. :func:`use_cpu_devices` (before any
+JAX computation; the ``torusfit`` command does it) splits the host into one
+device per core, so that the tiles run on all cores: 2x on two. It changes
+JAX's process-wide configuration, which is why importing torusfit does not do
+it. ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` does the same from
+the environment.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import jax
@@ -27,6 +35,36 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 AXIS = "rays"
+
+
+def use_cpu_devices(n: int | None = None) -> int:
+    """Make JAX's CPU platform ``n`` devices (default: one per core this
+    process may run on), so that torusfit's per-ray work runs on all cores.
+
+    Call it before any JAX computation (JAX fixes the device count when its
+    backend starts). Returns ``n``.
+
+    Raises:
+        ValueError: ``n`` < 1.
+        RuntimeError: JAX's backend has already started with another number
+            of CPU devices.
+    """
+    if n is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"use_cpu_devices: n must be a positive int, got {n!r}")
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError as err:
+        have = len(jax.devices("cpu"))
+        if have == n:
+            return n
+        raise RuntimeError(
+            f"use_cpu_devices: JAX has already started with {have} CPU device(s); call "
+            "torusfit.use_cpu_devices() before any JAX computation, or set "
+            f"XLA_FLAGS=--xla_force_host_platform_device_count={n} before starting Python"
+        ) from err
+    return n
 
 
 def ray_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh | None:

@@ -71,6 +71,19 @@ def _use_cache(path: Path) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def _use_cpu_devices(n: int | None) -> None:
+    """One JAX device per core (or ``n``): torusfit spreads rays over them.
+    Where JAX has already started (``main`` called in-process) the default is
+    quietly skipped; an explicit ``n`` gets a warning."""
+    from ._sharding import use_cpu_devices
+
+    try:
+        use_cpu_devices(n)
+    except RuntimeError as err:
+        if n is not None:
+            _warn(str(err))
+
+
 def _warn(message: str) -> None:
     _stderr_line(f"{PROG}: warning: {message}")
 
@@ -452,6 +465,9 @@ def _parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-q", "--quiet", action="store_true",
                         help="no progress bars or notes (bars show only on a terminal anyway)")
+    common.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+                        help="split the CPU into N JAX devices that share the rays (default: one "
+                             "per core for raycast, 1 otherwise: a single fit is compile-bound)")
     common.add_argument("--no-cache", action="store_true",
                         help=f"do not use the persistent compilation cache (now {cache_dir()}; "
                              "set by $TORUSFIT_CACHE_DIR)")
@@ -545,6 +561,13 @@ _COMMANDS = {"synth": _synth, "fit": _fit, "raycast": _raycast, "bench": _bench}
 def main(argv: list[str] | None = None) -> int:
     """Run the ``torusfit`` command with ``argv`` (default ``sys.argv[1:]``); the exit status."""
     args = _parser().parse_args(argv)
-    if args.command != "bench" and not args.no_cache:
-        _use_cache(cache_dir())
+    if args.command != "bench":
+        if args.cpu_devices is not None and args.cpu_devices < 1:
+            _parser().error(f"--cpu-devices must be >= 1, got {args.cpu_devices}")
+        if args.cpu_devices is not None:
+            _use_cpu_devices(args.cpu_devices)
+        elif args.command == "raycast":
+            _use_cpu_devices(None)
+        if not args.no_cache:
+            _use_cache(cache_dir())
     return _COMMANDS[args.command](args)
