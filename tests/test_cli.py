@@ -337,3 +337,10 @@ def test_cache_dir(monkeypatch, tmp_path):
     assert cli.cache_dir() == tmp_path / "j"
     monkeypatch.setenv("TORUSFIT_CACHE_DIR", str(tmp_path / "c"))
     assert cli.cache_dir() == tmp_path / "c"
+
+
+def test_raycast_chunk_default_is_the_librarys():
+    from torusfit import _raycast, cli
+
+    args = cli._parser().parse_args(["raycast", "--torus", "t.json", "--rays", "r.npy", "--out", "o.npz"])
+    assert args.chunk == _raycast.DEFAULT_CHUNK

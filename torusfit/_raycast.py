@@ -37,12 +37,18 @@ def _chunk_fn(mesh):
     )
 
 
+# Rays per chunk: large enough that copying a chunk in and out costs little
+# next to intersecting it (measured 65536 -> 262144: 11 -> 12.7 Mray/s over
+# two CPU devices), small enough to keep memory at a few tens of MB.
+DEFAULT_CHUNK = 1 << 18
+
+
 def raycast(
     torus: Torus,
     origins: np.ndarray,
     directions: np.ndarray,
     *,
-    chunk: int = 1 << 14,
+    chunk: int = DEFAULT_CHUNK,
     dtype=None,
     progress: Callable[[int, int], None] | None = None,
     out: dict[str, np.ndarray] | None = None,
@@ -59,7 +65,7 @@ def raycast(
     Arguments:
         torus: an unbatched :class:`Torus`.
         origins, directions: ``(N, 3)`` arrays (numpy, memory-mapped or JAX).
-        chunk: rays per chunk.
+        chunk: rays per chunk (default 262,144).
         dtype: working dtype (default: float32, or the inputs' float64 when
             x64 is enabled).
         progress: called as ``progress(done, total)`` after each chunk.
@@ -71,7 +77,7 @@ def raycast(
             ``jax.sharding`` mesh over rays, ``jax.shard_map``); default
             ``jax.devices()``: all GPUs, all hosts under
             ``jax.distributed``, the host CPU split by
-            ``XLA_FLAGS=--xla_force_host_platform_device_count``. The chunk
+            :func:`torusfit.use_cpu_devices`. The chunk
             is rounded up to a multiple of their count.
 
     Returns:

@@ -539,7 +539,8 @@ def _parser() -> argparse.ArgumentParser:
                    help=".npy of shape (N, 6) or (N, 2, 3) (origin, direction), memory-mapped; "
                         "or .npz with origins and directions, (N, 3) each")
     r.add_argument("--out", type=Path, required=True, help="output .npz")
-    r.add_argument("--chunk", type=_positive, default=1 << 16, help="rays per chunk (65536)")
+    # raycast's DEFAULT_CHUNK, spelled out: importing it would start JAX for --help.
+    r.add_argument("--chunk", type=_positive, default=1 << 18, help="rays per chunk (262144)")
 
     b = sub.add_parser(
         "bench", help="run the benchmarks (intersect, fit; both, quick, by default)",

@@ -589,6 +589,17 @@ def worker_shard(spec: dict) -> dict:
     s = best_of(lambda: jax.block_until_ready(f(torus, o, d)), spec["repeats"])
     rows.append(dict(what=f"intersect, rays sharded over {len(devs)} host devices (by hand)",
                      dtype="float32", rays=n, best_s=s, **_cpu()))
+    # The library's own paths with several devices: intersect on concrete
+    # arrays and raycast split the rays with shard_map by themselves.
+    o, d = jax.device_put(o_np), jax.device_put(d_np)
+    jax.block_until_ready(torusfit.intersect(torus, o, d))
+    s = best_of(lambda: jax.block_until_ready(torusfit.intersect(torus, o, d)), spec["repeats"])
+    rows.append(dict(what=f"intersect on concrete arrays, split over {len(devs)} CPU devices by the library",
+                     dtype="float32", rays=n, best_s=s, **_cpu()))
+    torusfit.raycast(torus, o_np, d_np)
+    s = best_of(lambda: torusfit.raycast(torus, o_np, d_np), spec["repeats"])
+    rows.append(dict(what=f"raycast (numpy in/out), split over {len(devs)} CPU devices by the library",
+                     dtype="float32", rays=n, best_s=s, **_cpu()))
     return dict(env=_env_info(jax), rows=rows)
 
 
@@ -837,7 +848,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=None,
                     help="timed repeats, best kept (default 5; 2 with --quick)")
     ap.add_argument("--jac-rays", type=int, default=1_000_000)
-    ap.add_argument("--chunk", type=int, default=1 << 16, help="raycast chunk (its default)")
+    # raycast's DEFAULT_CHUNK (this process does not import torusfit).
+    ap.add_argument("--chunk", type=int, default=1 << 18, help="raycast chunk (its default)")
     ap.add_argument("--chunk-sweep", type=int, nargs="*", default=None,
                     help="extra raycast chunks timed on the largest ray count, float32 "
                          "(default 4096 16384 262144 1048576; none with --quick)")
@@ -852,9 +864,11 @@ def main(argv=None) -> int:
     ap.add_argument("--stream-slab", type=int, default=1 << 22,
                     help="rays per raycast call when streaming into memmapped outputs")
     ap.add_argument("--tmpdir", default=None, help="where the stream's files go (default: $TMPDIR)")
-    ap.add_argument("--host-devices", type=int, default=0,
-                    help="also time intersect with rays sharded by hand over this many host CPU "
-                         "devices (--xla_force_host_platform_device_count), in its own process")
+    ap.add_argument("--host-devices", type=int, default=len(os.sched_getaffinity(0)),
+                    help="also time intersect and raycast with the rays split over this many "
+                         "host CPU devices (torusfit.use_cpu_devices; "
+                         "--xla_force_host_platform_device_count), in its own process "
+                         "(default: one per core; 0 or 1: skip)")
     ap.add_argument("--no-embree", action="store_true")
     ap.add_argument("--no-cache-check", action="store_true",
                     help="skip the first calls with a warm persistent compilation cache")
@@ -949,8 +963,8 @@ def main(argv=None) -> int:
     print(f"- JAX {env['jax']}, backend `{env['backend']}`, jax.devices() = {env['devices']} "
           f"({env['n_devices']} device(s); host CPU devices: {env['n_cpu_devices']})")
     if env["n_devices"] > 1:
-        print(f"- **note: {env['n_devices']} devices visible**; intersect runs on the first "
-              "unless its inputs are sharded (the library does not shard by default)")
+        print(f"- **note: {env['n_devices']} devices visible**; jitted intersect runs on the "
+              "first unless its inputs are sharded; eager intersect and raycast split the rays")
     if env["xla_flags"]:
         print(f"- XLA_FLAGS = `{env['xla_flags']}`")
     print(f"- host: {os.cpu_count()} CPUs (affinity {len(os.sched_getaffinity(0))}), load average "
@@ -1011,6 +1025,18 @@ def main(argv=None) -> int:
                 cells.append(f"{ri / _rate(tv[0]):.3f} (trivial {_rate(tv[0]):.0f} Mray/s)"
                              if tv else "")
                 ratio_rows.append(cells)
+    for r in (shard["rows"] if shard else []):
+        if "by the library" not in r["what"]:
+            continue
+        ri = _rate(r)
+        cells = [r["dtype"], f"{r['rays']:,}", r["what"], f"{ri:.2f}"]
+        for faces in MESH_SECTIONS:
+            e = find(lambda e: e.get("faces") == faces and e["rays"] == r["rays"])
+            cells.append(f"{ri / _rate(e[0]):.2f}x" if e else "")
+        tv = find(lambda e: e["what"].startswith("trivial") and e["dtype"] == "float32"
+                  and e["rays"] == r["rays"])
+        cells.append(f"{ri / _rate(tv[0]):.3f}" if tv else "")
+        ratio_rows.append(cells)
     print(_table(["dtype", "rays", "how", "Mray/s", "/ Embree 4096 faces", "/ Embree 65536 faces",
                   "/ trivial XLA pass"], ratio_rows))
     jac = find(lambda r: r["what"].startswith("jacobian"))
