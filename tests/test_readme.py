@@ -2,7 +2,9 @@
 
 The ```python blocks are executed in order in one namespace (later blocks use
 names from earlier ones), in a fresh interpreter so that float64 is off as it
-is for a reader (the test session enables x64 in conftest). The set-up block's
+is for a reader (the test session enables x64 in conftest). A block that
+starts with ``# In a new Python process`` runs alone, in an interpreter of
+its own. The set-up block's
 commands must appear verbatim as commands in ``.ci/run``, so the README and CI
 cannot drift apart.
 """
@@ -46,10 +48,11 @@ def commands(text: str) -> list[str]:
     return [s for s in (line.strip() for line in text.splitlines()) if s and not s.startswith("#")]
 
 
-def test_readme_python_blocks_run_in_order():
-    blocks = fenced_blocks("python")
-    assert blocks, "README.md has no ```python blocks"
-    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+_ALONE = "# In a new Python process"
+
+
+def _run_blocks(blocks):
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_ENABLE_X64", "XLA_FLAGS")}
     proc = subprocess.run(
         [sys.executable, "-c", _DRIVER], input=json.dumps(blocks), cwd=ROOT, env=env,
         capture_output=True, text=True, timeout=600,
@@ -57,12 +60,25 @@ def test_readme_python_blocks_run_in_order():
     assert proc.returncode == 0, f"README example failed:\n{proc.stderr[-6000:]}"
 
 
+def test_readme_python_blocks_run_in_order():
+    blocks = [b for b in fenced_blocks("python") if not b[1].startswith(_ALONE)]
+    assert blocks, "README.md has no ```python blocks"
+    _run_blocks(blocks)
+
+
+def test_readme_python_blocks_that_need_a_new_process():
+    alone = [b for b in fenced_blocks("python") if b[1].startswith(_ALONE)]
+    assert alone, f"README.md has no block starting with {_ALONE!r}"
+    for block in alone:
+        _run_blocks([block])
+
+
 def test_ci_runs_the_readme_set_up_commands():
     bash = fenced_blocks("bash")
     assert bash, "README.md has no ```bash block"
     set_up = commands(bash[0][1])  # the "Install and run" block comes first
     assert any("pip install" in c and "examples/" in c for c in set_up), set_up
-    assert "python -m pytest -q" in set_up, set_up
+    assert any(c.startswith("python -m pytest -q") for c in set_up), set_up
     ci = commands(CI.read_text())
     missing = [c for c in set_up if c not in ci]
     assert not missing, f".ci/run does not run the README's set-up commands {missing}"
