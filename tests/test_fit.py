@@ -190,3 +190,14 @@ def test_covariance_covers_the_truth():
     coverage = inside[converged].mean(0)
     print("coverage per parameter:", np.round(coverage, 3))
     assert np.all(coverage >= 0.90) and np.all(coverage <= 0.98), coverage
+
+
+def test_compiled_sizes_cover_the_rays_with_little_padding():
+    from torusfit._fit._api import _bucket
+
+    sizes = [_bucket(n) for n in range(1, 70_000, 37)]
+    assert all(b >= max(n, 4096) for n, b in zip(range(1, 70_000, 37), sizes))
+    assert sizes == sorted(sizes)  # a larger scan never gets a smaller program
+    waste = [(b - n) / b for n, b in zip(range(1, 70_000, 37), sizes) if n > 8192]
+    assert max(waste) <= 0.2
+    assert len(set(sizes)) <= 16  # few distinct compilations up to 70k rays

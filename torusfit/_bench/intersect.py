@@ -31,10 +31,9 @@ call" really is the first call in a process):
   (converted outside the timing); the scene (BVH) build is timed separately.
 * ``stream``: ``--rays-stream`` rays written to memory-mapped ``.npy`` files
   (float32 by default) in a temporary directory and streamed through
-  ``raycast``: (a) into memory-mapped ``.npy`` outputs, slab by slab (raycast
-  has no ``out=``, so each slab goes through one ``raycast`` call and is copied
-  into the output memmaps), and (b) one ``raycast`` call over the whole memmap
-  (outputs in RAM, as raycast allocates them). Peak memory is sampled from
+  ``raycast``: (a) one call writing into memory-mapped ``.npy`` outputs
+  (``out=``), and (b) one call with the outputs in RAM, as raycast allocates
+  them. Peak memory is sampled from
   ``/proc/self/status`` (``RssAnon``: heap, not the file-backed pages of the
   memmaps) every 5 ms, in a fresh process each.
 """
@@ -633,20 +632,13 @@ def worker_stream(spec: dict) -> dict:
             point=open_memmap(os.path.join(d, "point.npy"), "w+", dtype, (n, 3)),
             normal=open_memmap(os.path.join(d, "normal.npy"), "w+", dtype, (n, 3)),
         )
-        slab = spec["slab"]
         t0 = time.perf_counter()
-        for s in range(0, n, slab):
-            e = min(s + slab, n)
-            r = torusfit.raycast(torus, o_mm[s:e], d_mm[s:e], chunk=chunk, dtype=dtype)
-            for k, v in r.items():
-                out[k][s:e] = v
-            del r
+        torusfit.raycast(torus, o_mm, d_mm, chunk=chunk, dtype=dtype, out=out)
         res["seconds"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         for v in out.values():
             v.flush()
         res["flush_s"] = time.perf_counter() - t0
-        res["slab"] = slab
     else:
         t0 = time.perf_counter()
         out = torusfit.raycast(torus, o_mm, d_mm, chunk=chunk, dtype=dtype)
@@ -790,8 +782,7 @@ def bench_stream(args, note) -> list[dict]:
         d_mm.flush()
         del o_mm, d_mm
         write_s = time.perf_counter() - t0
-        spec = dict(origins=po, directions=pd, chunk=args.chunk, dtype=dtype.name, out_dir=tmp,
-                    slab=args.stream_slab)
+        spec = dict(origins=po, directions=pd, chunk=args.chunk, dtype=dtype.name, out_dir=tmp)
         r = run_worker("stream", dict(spec, mode="memmap"))
         r["write_inputs_s"] = write_s
         results.append(r)
@@ -861,8 +852,6 @@ def main(argv=None) -> int:
                          "0 skips)")
     ap.add_argument("--stream-dtype", default="float32", choices=["float32", "float64"],
                     help="dtype of the streamed input files and of the computation")
-    ap.add_argument("--stream-slab", type=int, default=1 << 22,
-                    help="rays per raycast call when streaming into memmapped outputs")
     ap.add_argument("--tmpdir", default=None, help="where the stream's files go (default: $TMPDIR)")
     ap.add_argument("--host-devices", type=int, default=len(os.sched_getaffinity(0)),
                     help="also time intersect and raycast with the rays split over this many "
@@ -1079,7 +1068,7 @@ def main(argv=None) -> int:
         srow = []
         for s in stream:
             beyond = s["peak_anon"] - (s["out_bytes"] if s["mode"] == "ram" else 0)
-            what = ("raycast per slab of {:,} rays into memmapped outputs".format(s["slab"])
+            what = ("one raycast call into memmapped outputs (out=)"
                     if s["mode"] == "memmap"
                     else "one raycast call over the memmaps (outputs in RAM)")
             srow.append([
@@ -1099,9 +1088,6 @@ def main(argv=None) -> int:
               f"outputs {_gib(s0['out_bytes'])}; chunk {s0['chunk']:,}; "
               "'peak heap' is RssAnon sampled every 5 ms (the memmaps' pages are file-backed and "
               "not in it; for the one-call run the in-RAM outputs are subtracted)")
-        print("- raycast has no `out=`: streaming into memmapped outputs needs one raycast call "
-              "per slab plus a copy (an `out=` dict of preallocated arrays, or a generator of "
-              "per-chunk results, would remove the copy and the pipeline drain at slab ends)")
 
     checks = (j64["checks"] if j64 else []) + (emb["checks"] if emb else [])
     if checks or xcheck:

@@ -101,9 +101,14 @@ def _start(points, normals, nvalid, model, key, init):
 
 
 def _bucket(n: int) -> int:
-    """The padded number of measurements the core is compiled for: a power
-    of two, at least 4096, so scans of similar sizes share one compilation."""
-    return max(4096, 1 << max(n - 1, 0).bit_length())
+    """The padded number of measurements the core is compiled for, so that
+    scans of similar sizes share one compilation: at least 4096, and above
+    8192 a multiple of a quarter of the power of two below (20480 for 19200
+    rays), so padding wastes at most a quarter of the work rather than half."""
+    if n <= 8192:
+        return max(4096, 1 << max(n - 1, 0).bit_length())
+    step = 1 << (n.bit_length() - 3)
+    return -(-n // step) * step
 
 
 def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResult:
