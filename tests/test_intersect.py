@@ -71,13 +71,14 @@ def test_t_range_selects_later_roots(dtype):
     assert not intersect(T, o, d, t_min=6.3).hit
 
 
-def test_entry_depth_skips_exits_against_the_reference():
-    """``entry_depth`` is the first root after ``t_min`` where the ray enters
+def test_first_crossing_and_entries_only_against_the_reference():
+    """``first_crossing`` is ``intersect``'s ``t``; with ``entries_only`` it is
+    the first root after ``t_min`` where the ray enters
     the solid, by the mpmath reference's roots and the side each root leads
     to; rays start outside, inside the tube and inside the hole."""
     import reference
 
-    from torusfit._intersect import entry_depth
+    from torusfit._intersect import first_crossing
 
     rng = np.random.default_rng(7)
     R, r1, r2 = 1.0, 0.3, 0.45
@@ -94,7 +95,10 @@ def test_entry_depth_skips_exits_against_the_reference():
     d = rng.normal(size=(n, 3))
     d[: n // 4] = -o[: n // 4] + 0.2 * rng.normal(size=(n // 4, 3))  # across the hole
     t_min = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(0, 1, n))
-    got = np.asarray(entry_depth(T, o.astype(np.float32), d.astype(np.float32), t_min=t_min.astype(np.float32)))
+    o32, d32, tm32 = o.astype(np.float32), d.astype(np.float32), t_min.astype(np.float32)
+    got = np.asarray(first_crossing(T, o32, d32, t_min=tm32, entries_only=True))
+    np.testing.assert_array_equal(np.asarray(first_crossing(T, o32, d32, t_min=tm32)),
+                                  np.asarray(intersect(T, o32, d32, t_min=tm32).t))
 
     def inside(p):
         y = p @ A

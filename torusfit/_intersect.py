@@ -527,22 +527,24 @@ def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
     return Hit(t=t, hit=hit, point=jnp.stack(point, -1), normal=jnp.stack(normal, -1))
 
 
-def entry_depth(
+def first_crossing(
     torus: Torus,
     origins: Float[ArrayLike, "*rays 3"],
     directions: Float[ArrayLike, "*rays 3"],
     *,
     t_min: Float[ArrayLike, "*rays"] = 0.0,
+    entries_only: bool = False,
 ) -> Float[Array, "*rays"]:
-    """``t`` of the first point after ``t_min`` where each ray *enters* the
-    solid torus (``inf`` where none): what a depth sensor sees from a ray
-    that may start inside the tube. Crossings where the ray leaves are
-    skipped. Differentiable as :func:`intersect`'s ``t``; no tiling or
-    sharding (meant for use inside a traced fit)."""
-    args, shape, _ = _prepare(torus, origins, directions, t_min, math.inf, "entry_depth")
+    """``t`` of the first crossing of each ray with the surface after
+    ``t_min`` (``inf`` where none): :func:`intersect`'s ``t`` without the
+    point and normal. With ``entries_only`` only points where the ray
+    *enters* the solid torus count (crossings where it leaves are skipped).
+    Differentiable as :func:`intersect`'s ``t``; no tiling or sharding
+    (meant for use inside a traced fit)."""
+    args, shape, _ = _prepare(torus, origins, directions, t_min, math.inf, "first_crossing")
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
     o = _components(jnp.broadcast_to(o, shape + (3,)))
     d = _components(jnp.broadcast_to(d, shape + (3,)))
     t_min = jnp.broadcast_to(t_min, shape)
     t_max = jnp.broadcast_to(t_max, shape)
-    return _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, True)
+    return _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, bool(entries_only))

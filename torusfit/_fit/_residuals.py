@@ -8,11 +8,11 @@ is where the ray comes closest to the surface (the minimum of the implicit
 function along it) and ``gap`` the signed distance from there to the surface;
 at tangency ``gap = 0`` and ``t_closest = t_hit``, so the two pieces join and
 early iterates keep their data. The model depth is that of the model's first
-entry (a crossing into the solid) beyond one tube radius in front of the
-measured point, not the first crossing of all: a full-torus model of a torus
-segment then is not shadowed by its own missing part, and its back walls do
-not explain outliers behind the surface. No NaN reaches the solver: invalid rays
-and degenerate lanes give a zero residual with zero derivatives.
+crossing beyond one tube radius in front of the measured point, not the first
+crossing of all: a full-torus model of a torus segment then is not shadowed
+by its own missing part, and the inner wall seen through a cut end (where the
+ray leaves the model's solid) is explained. No NaN reaches the solver:
+invalid rays and degenerate lanes give a zero residual with zero derivatives.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._distance import signed_distance
-from .._intersect import entry_depth
+from .._intersect import first_crossing
 from .._torus import Torus
 
 LOSSES = ("huber", "cauchy", "linear")
@@ -106,16 +106,16 @@ def depth_residuals(
     t_safe = jnp.where(valid, depth, 1)
     o = jnp.where(valid[:, None], origins, 0)
     d = jnp.where(valid[:, None], directions, 1)
-    # The model's first entry after a tube radius in front of the
+    # The model's first crossing after a tube radius in front of the
     # measurement: parts of the model further in front (the missing part of
     # a segment's ring, seen through) do not shadow the measured surface.
     tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) / jnp.linalg.norm(d, axis=-1)
     t_min = jnp.maximum(t_safe - tube, 0)
-    # A sensor sees where a ray enters the solid. A crossing where it leaves
-    # (the back of a tube: the window began inside it) would let the model's
-    # back walls explain outliers behind the surface, and fatten the tube to
-    # do so: only entries count.
-    t_hit = entry_depth(torus, o, d, t_min=t_min)
+    # Any crossing, not only entries into the solid: a measured point on the
+    # inner wall of a pipe elbow, seen through its cut end, is where the ray
+    # leaves the full-torus model (counting entries only cost that family
+    # most of its successes; full elbows fit as well either way).
+    t_hit = first_crossing(torus, o, d, t_min=t_min)
     hit = jnp.isfinite(t_hit)
     hit_res = jnp.where(hit, t_hit, t_safe) - t_safe
     t_c = _closest_approach(torus, o, d, t_safe)
