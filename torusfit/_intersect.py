@@ -506,12 +506,22 @@ def _tiled_hit(shape, n, args):
     )
 
 
+def _ray_components(x, shape):
+    """Contiguous x/y/z components of rays ``x`` broadcast to ``shape + (3,)``."""
+    return _components(jnp.broadcast_to(x, shape + (3,)))
+
+
+def _first_t(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
+    """``t`` of the first hit of rays given as x/y/z component arrays of ``shape``."""
+    t_min = jnp.broadcast_to(t_min, shape)
+    t_max = jnp.broadcast_to(t_max, shape)
+    return _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only)
+
+
 def _hit_parts(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment):
     """``t``, ``hit`` and the point's and normal's x/y/z components of rays
     given as x/y/z component arrays of ``shape``."""
-    t_min = jnp.broadcast_to(t_min, shape)
-    t_max = jnp.broadcast_to(t_max, shape)
-    t = _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, False)
+    t = _first_t(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment)
     hit = jnp.isfinite(t)
     ts = jnp.where(hit, t, 0)
     o = tuple(jnp.where(hit, x, 0) for x in o)
@@ -521,8 +531,7 @@ def _hit_parts(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment):
 
 
 def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
-    o = _components(jnp.broadcast_to(o, shape + (3,)))
-    d = _components(jnp.broadcast_to(d, shape + (3,)))
+    o, d = _ray_components(o, shape), _ray_components(d, shape)
     t, hit, point, normal = _hit_parts(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment)
     return Hit(t=t, hit=hit, point=jnp.stack(point, -1), normal=jnp.stack(normal, -1))
 
@@ -543,8 +552,5 @@ def first_crossing(
     (meant for use inside a traced fit)."""
     args, shape, _ = _prepare(torus, origins, directions, t_min, math.inf, "first_crossing")
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
-    o = _components(jnp.broadcast_to(o, shape + (3,)))
-    d = _components(jnp.broadcast_to(d, shape + (3,)))
-    t_min = jnp.broadcast_to(t_min, shape)
-    t_max = jnp.broadcast_to(t_max, shape)
-    return _hit_t(C, A, R, r1, r2, o, d, t_min, t_max, segment, bool(entries_only))
+    o, d = _ray_components(o, shape), _ray_components(d, shape)
+    return _first_t(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment, bool(entries_only))

@@ -18,8 +18,8 @@ code runs unchanged.
 
 On a CPU, JAX makes one device, and XLA runs a loop (the intersector's loop
 over tiles of rays) on one core of it. :func:`use_cpu_devices` (before any
-JAX computation; the ``torusfit`` command does it) splits the host into one
-device per core, so that the tiles run on all cores: 2x on two. It changes
+JAX computation; ``torusfit raycast`` does it) splits the host into one
+device per core, so that the tiles run on all cores (1.6x on two). It changes
 JAX's process-wide configuration, which is why importing torusfit does not do
 it. ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` does the same from
 the environment.
@@ -51,7 +51,7 @@ def use_cpu_devices(n: int | None = None) -> int:
     """
     if n is None:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    if not (isinstance(n, int) and n >= 1):
+    if isinstance(n, bool) or not (isinstance(n, int) and n >= 1):
         raise ValueError(f"use_cpu_devices: n must be a positive int, got {n!r}")
     try:
         jax.config.update("jax_num_cpu_devices", n)

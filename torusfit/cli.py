@@ -465,7 +465,7 @@ def _parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-q", "--quiet", action="store_true",
                         help="no progress bars or notes (bars show only on a terminal anyway)")
-    common.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+    common.add_argument("--cpu-devices", type=_positive, default=None, metavar="N",
                         help="split the CPU into N JAX devices that share the rays (default: one "
                              "per core for raycast, 1 otherwise: a single fit is compile-bound)")
     common.add_argument("--no-cache", action="store_true",
@@ -563,12 +563,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the ``torusfit`` command with ``argv`` (default ``sys.argv[1:]``); the exit status."""
     args = _parser().parse_args(argv)
     if args.command != "bench":
-        if args.cpu_devices is not None and args.cpu_devices < 1:
-            _parser().error(f"--cpu-devices must be >= 1, got {args.cpu_devices}")
-        if args.cpu_devices is not None:
+        if args.cpu_devices is not None or args.command == "raycast":
             _use_cpu_devices(args.cpu_devices)
-        elif args.command == "raycast":
-            _use_cpu_devices(None)
         if not args.no_cache:
             _use_cache(cache_dir())
     return _COMMANDS[args.command](args)

@@ -109,7 +109,8 @@ def depth_residuals(
     # The model's first crossing after a tube radius in front of the
     # measurement: parts of the model further in front (the missing part of
     # a segment's ring, seen through) do not shadow the measured surface.
-    tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) / jnp.linalg.norm(d, axis=-1)
+    dn = jnp.linalg.norm(d, axis=-1)
+    tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) / dn
     t_min = jnp.maximum(t_safe - tube, 0)
     # Any crossing, not only entries into the solid: a measured point on the
     # inner wall of a pipe elbow, seen through its cut end, is where the ray
@@ -120,7 +121,7 @@ def depth_residuals(
     hit_res = jnp.where(hit, t_hit, t_safe) - t_safe
     t_c = _closest_approach(torus, o, d, t_safe)
     p_c = o + t_c[:, None] * d
-    gap = _radial_gap(torus, p_c) / jnp.linalg.norm(d, axis=-1)
+    gap = _radial_gap(torus, p_c) / dn
     miss_res = (t_c - t_safe) + gap
     r = jnp.where(hit, hit_res, miss_res)
     return jnp.where(valid & jnp.isfinite(r), r, 0)
