@@ -19,6 +19,7 @@ from .._sharding import padded_size, ray_mesh, shard_rays
 from .._torus import Torus
 from ._init import initial_guess
 from ._normals import normals_from_depth, normals_from_points
+from ._planes import plane_pixels
 from ._residuals import LOSSES
 from ._result import FLAG_DEGENERATE_START, FLAG_MISMATCH, FitResult
 from ._solve import BACKENDS, MIN_VALID, SOLVERS, fit_core
@@ -88,6 +89,10 @@ def _valid(o, d, depth, what="depth"):
     return valid
 
 
+# Automatic starts tried (fresh samples each) while they look degenerate.
+START_TRIES = 4
+
+
 def _start(points, normals, nvalid, model, key, init):
     if init is not None:
         if not isinstance(init, Torus):
@@ -96,8 +101,26 @@ def _start(points, normals, nvalid, model, key, init):
             raise ValueError("fit: init must be a single, full torus")
         r2 = init.r2 if model == "elliptical" else init.r1
         return Torus(init.center, init.axis, init.R, init.r1, r2), jnp.asarray(False)
-    guess, info = initial_guess(points, normals, nvalid, model=model, key=key)
-    return guess, info.degenerate
+    # A start that looks degenerate may just have drawn poor samples (a small
+    # torus beside many outliers): draw again, and keep the best score.
+    best = None
+    for k in [key, *jax.random.split(key, START_TRIES - 1)]:
+        guess, info = initial_guess(points, normals, nvalid, model=model, key=k)
+        if best is None or float(info.score) < float(best[1].score):
+            best = guess, info
+        if not bool(info.degenerate):
+            break
+    return best[0], best[1].degenerate
+
+
+def _set_planes_aside(points, normals, nvalid, valid, ranges=None, image=False):
+    """``valid`` and ``nvalid`` without the pixels of large planes
+    (:func:`torusfit._fit._planes.plane_pixels`)."""
+    on_plane, _ = plane_pixels(points, normals, nvalid, valid, ranges=ranges, image=image)
+    if not on_plane.any():
+        return valid, nvalid
+    keep = jnp.asarray(~on_plane)
+    return valid & keep, nvalid & keep
 
 
 def _bucket(n: int) -> int:
@@ -189,6 +212,7 @@ def fit(
     max_steps: int = 100,
     key=None,
     devices=None,
+    remove_planes: bool = True,
 ) -> FitResult:
     """Fit a torus to depth measurements along rays.
 
@@ -218,6 +242,11 @@ def fit(
             stages (a 1-D ``jax.sharding`` mesh; default ``jax.devices()``,
             see :mod:`torusfit._sharding`); results equal the single-device
             run up to the order of floating-point sums.
+        remove_planes: set aside the returns of large planes (a table, a
+            wall, an occluding board: at least 40% of the returns, with at
+            least 100 other pixels beside them; see
+            :mod:`torusfit._fit._planes`) before the start and the fit; their
+            ``inliers`` are False. A torus alone is never taken for a plane.
 
     Returns:
         A :class:`FitResult`, in the units of the input. If the fit does not
@@ -241,6 +270,9 @@ def fit(
         points = o + depth[:, None] * d
         normals, nvalid = normals_from_points(np.asarray(jnp.where(valid[:, None], points, jnp.nan)))
         normals, nvalid = jnp.asarray(normals, depth.dtype), jnp.asarray(nvalid) & valid
+    if remove_planes:
+        ranges = jnp.where(valid, depth * jnp.linalg.norm(d, axis=-1), 0)
+        valid, nvalid = _set_planes_aside(points, normals, nvalid, valid, ranges, image=depth.ndim >= 2)
     start, degenerate = _start(points, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
@@ -264,6 +296,7 @@ def fit_points(
     max_steps: int = 100,
     key=None,
     devices=None,
+    remove_planes: bool = True,
 ) -> FitResult:
     """Fit a torus to a point cloud (laser scanners) by the geometric
     point-to-surface distance: exact for circular tori, the point-to-ellipse
@@ -272,7 +305,8 @@ def fit_points(
     Arguments:
         points: ``(N, 3)``; non-finite rows are ignored.
         normals: ``(N, 3)`` or ``None`` (estimated from nearest neighbours).
-        Other arguments as :func:`fit`; ``loss_scale`` is in length units.
+        Other arguments as :func:`fit` (``remove_planes`` without the image
+            neighbours); ``loss_scale`` is in length units.
 
     Returns:
         A :class:`FitResult`; the axis sign is the one whose largest
@@ -296,6 +330,8 @@ def fit_points(
         if nrm.shape != pts.shape:
             raise ValueError(f"fit_points: normals of shape {nrm.shape} do not match points {pts.shape}")
         nvalid = valid & jnp.all(jnp.isfinite(nrm), -1)
+    if remove_planes:
+        valid, nvalid = _set_planes_aside(pts, nrm, nvalid, valid)
     key = jax.random.key(0) if key is None else key
     k_init, k_fit = jax.random.split(key)
     start, degenerate = _start(pts, nrm, nvalid, model, k_init, init)

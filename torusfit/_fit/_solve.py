@@ -38,6 +38,10 @@ MIN_VALID = 50
 # The second pass keeps the residuals within this many robust standard
 # deviations, as do the reported inliers.
 REJECT = 3.0
+# The parameters count as determined while the column-scaled Jacobian's
+# smallest singular value exceeds this many machine epsilons of its largest
+# (the covariance is then accurate to about 1%).
+COND_LIMIT = 100.0
 # Huber's and Cauchy's tuning constants (95% efficiency at the normal).
 _TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
 
@@ -194,13 +198,13 @@ def fit_core(
         return resid(_params.from_report(q, torus.axis, elliptical), *data, inliers)
 
     J = jax.jacfwd(report_resid)(rep0)
-    JtJ = J.T @ J
-    # Scale columns before inverting: centre in metres, angles in radians.
-    d = jnp.sqrt(jnp.maximum(jnp.diag(JtJ), jnp.finfo(dtype).tiny))
-    M = JtJ / d[:, None] / d[None, :]
-    evals = jnp.linalg.eigvalsh(M)
-    cond_ok = evals[0] > 1e3 * jnp.finfo(dtype).eps * evals[-1]
-    cov = var * jnp.linalg.inv(M) / d[:, None] / d[None, :]
+    # (J^T J)^-1 from the singular values of J itself, with unit columns
+    # (centre in metres, angles in radians): forming J^T J would square the
+    # condition number, which float32 cannot afford on a partly seen torus.
+    d = jnp.sqrt(jnp.maximum(jnp.sum(J * J, 0), jnp.finfo(dtype).tiny))
+    _, sv, vt = jnp.linalg.svd(jnp.linalg.qr(J / d, mode="r"))
+    cond_ok = sv[-1] > COND_LIMIT * jnp.finfo(dtype).eps * sv[0]
+    cov = var * ((vt.T / jnp.maximum(sv, jnp.finfo(dtype).tiny) ** 2) @ vt) / d[:, None] / d[None, :]
     stderr = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0))
 
     flags = jnp.asarray(0, jnp.int32)

@@ -1,0 +1,192 @@
+"""Large planes in a scan (a table, a wall, an occluding board), set aside
+before the fit.
+
+A torus seen beside a plane that fills most of the image is a small minority
+of the returns: the least-median scores of the automatic start need a torus
+majority, and the robust scale of the least-squares stages would be the
+plane's. So the pixels of a dominant plane are found first and left out of
+both. The detector is a RANSAC on oriented points: every sampled point with
+a normal is a plane hypothesis (a one-point minimal set); a hypothesis's
+consensus is the sampled points within ``tau`` of it whose normals agree to
+within :data:`MAX_ANGLE_DEG` (points without a normal count on distance
+alone); the best is refitted to its consensus (PCA), and ``tau`` is set to
+:data:`N_SIGMA` robust standard deviations of the consensus's distances, twice.
+
+A torus cannot pass as a large plane: its meridian curvature is ``1/r``
+everywhere, so the points within the normal-angle gate of any plane are a
+band around one parallel of the tube, a small share of its returns (well
+under :data:`MIN_FRACTION` of them). A plane is set aside only if it holds at
+least :data:`MIN_FRACTION` of the valid returns and at least
+:data:`MIN_REMAINING` pixels with normals are left beside it (else the scan
+*is* the plane, and the start's degeneracy test must see it). In an image,
+a pixel most of whose 8 neighbours are on the plane goes with it: an outlier
+return among a board's pixels is then no torus evidence either.
+
+This runs in NumPy, outside ``jit``, on the valid points only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["plane_pixels"]
+
+MIN_FRACTION = 0.4
+MIN_REMAINING = 100
+MAX_ANGLE_DEG = 12.0
+MIN_AGREE = 0.6
+N_SIGMA = 3.5
+N_HYPOTHESES = 64
+N_SAMPLE = 4096
+N_BINS = 8  # range bins of the tolerance
+N_GROW = 3  # growth steps into neighbouring pixels within the tolerance
+
+
+def _refit(P, w):
+    """The least-squares plane ``(n, c)`` (``n . x = c``) of the points ``P[w]``."""
+    X = P[w]
+    mu = X.mean(0)
+    _, _, vt = np.linalg.svd(X - mu, full_matrices=False)
+    n = vt[-1]
+    return n, float(n @ mu)
+
+
+class _Tolerance:
+    """``N_SIGMA`` robust standard deviations of a plane's residuals ``d``
+    (at ``ranges``), as a function of the range: the MAD in range quantile
+    bins, interpolated (sensor noise grows with range, as the square for
+    Kinect-like sensors). Without ranges, one constant."""
+
+    def __init__(self, d, ranges, floor):
+        d = np.abs(d)
+        n_bins = 1 if ranges is None else int(np.clip(d.size // 200, 1, N_BINS))
+        if n_bins == 1:
+            self.at, self.value = None, max(N_SIGMA * 1.4826 * float(np.median(d)), floor)
+            return
+        edges = np.quantile(ranges, np.linspace(0, 1, n_bins + 1))
+        which = np.clip(np.searchsorted(edges, ranges, side="right") - 1, 0, n_bins - 1)
+        centres, sig = [], []
+        for b in range(n_bins):
+            sel = which == b
+            if np.sum(sel) >= 20:
+                centres.append(float(np.median(ranges[sel])))
+                sig.append(max(N_SIGMA * 1.4826 * float(np.median(d[sel])), floor))
+        if len(centres) < 2:
+            self.at, self.value = None, max(N_SIGMA * 1.4826 * float(np.median(d)), floor)
+            return
+        self.at, self.value = np.array(centres), np.array(sig)
+
+    def __call__(self, ranges):
+        if self.at is None:
+            return self.value
+        # Linear within the bins, and beyond the last one along its slope
+        # (if it rises): the farthest returns are the noisiest.
+        slope = max((self.value[-1] - self.value[-2]) / max(self.at[-1] - self.at[-2], 1e-300), 0.0)
+        beyond = self.value[-1] + slope * np.maximum(ranges - self.at[-1], 0)
+        return np.where(ranges > self.at[-1], beyond, np.interp(ranges, self.at, self.value))
+
+
+def _consensus(P, N, has_n, n, c, tau, cos_max):
+    agree = np.where(has_n, np.abs(N @ n) >= cos_max, True)
+    return (np.abs(P @ n - c) <= tau) & agree
+
+
+def _best_plane(P, N, has_n, ranges, rng):
+    """The dominant plane ``(n, c, tolerance)`` of a sample, or ``None``."""
+    cos_max = math.cos(math.radians(MAX_ANGLE_DEG))
+    cand = np.flatnonzero(has_n)
+    if cand.size == 0:
+        return None
+    hyp = rng.choice(cand, min(N_HYPOTHESES, cand.size), replace=False)
+    n_h = N[hyp]
+    c_h = np.sum(n_h * P[hyp], -1)
+    # A loose first tolerance: 2% of the sample's RMS spread.
+    spread = math.sqrt(np.mean(np.sum((P - P.mean(0)) ** 2, -1)))
+    tau = 0.02 * spread
+    dist = np.abs(P @ n_h.T - c_h)
+    agree = np.where(has_n[:, None], np.abs(N @ n_h.T) >= cos_max, True)
+    k = int(np.argmax(np.sum((dist <= tau) & agree, 0)))
+    n, c = n_h[k], c_h[k]
+    for _ in range(2):
+        w = _consensus(P, N, has_n, n, c, tau, cos_max)
+        if np.sum(w) < 3:
+            return None
+        n, c = _refit(P, w)
+        tol = _Tolerance(P[w] @ n - c, None if ranges is None else ranges[w], 1e-6 * spread)
+        tau = tol(ranges)
+    return n, c, tol
+
+
+def _neighbour_count(mask):
+    """How many of the 8 image neighbours of each pixel are in ``mask`` (over
+    the last two axes; outside the image counts as not)."""
+    m = np.pad(mask, [(0, 0)] * (mask.ndim - 2) + [(1, 1), (1, 1)]).astype(np.int8)
+    H, W = mask.shape[-2:]
+    count = np.zeros(mask.shape, np.int8)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv or du:
+                count += m[..., 1 + dv : 1 + dv + H, 1 + du : 1 + du + W]
+    return count
+
+
+def plane_pixels(points, normals, has_normal, valid, *, ranges=None, image: bool, max_planes: int = 2, seed: int = 0):
+    """Which measurements lie on large planes (see the module docstring).
+
+    Arguments:
+        points, normals: ``(..., 3)``; ``normals`` are used where ``has_normal``.
+        has_normal, valid: ``(...)`` boolean masks.
+        ranges: ``(...)`` the sensor's distance to each point, if known: the
+            tolerance may then grow with it (sensor noise does).
+        image: the last two axes are image rows and columns (then the plane
+            grows into neighbouring pixels within its tolerance whatever
+            their normals, and takes a pixel most of whose 8 neighbours are
+            on it).
+        max_planes: at most this many planes, largest first.
+        seed: the sampling's seed (the result is deterministic).
+
+    Returns:
+        ``(mask, planes)``: a boolean mask shaped like ``valid``, and the
+        planes set aside as ``(normal, offset, n_pixels)``.
+    """
+    P = np.asarray(points, np.float64)
+    N = np.asarray(normals, np.float64)
+    valid = np.asarray(valid, bool)
+    has_n = np.asarray(has_normal, bool) & valid & np.all(np.isfinite(N), -1)
+    N = np.where(has_n[..., None], N, 0.0)
+    P = np.where(valid[..., None], P, 0.0)
+    rf = None if ranges is None else np.where(valid, np.asarray(ranges, np.float64), 0.0).reshape(-1)
+    Pf, Nf, hf = P.reshape(-1, 3), N.reshape(-1, 3), has_n.reshape(-1)
+    rng = np.random.default_rng(seed)
+    cos_max = math.cos(math.radians(MAX_ANGLE_DEG))
+    grow = image and valid.ndim >= 2
+    removed = np.zeros(valid.shape, bool)
+    planes = []
+    for _ in range(max_planes):
+        left = valid & ~removed
+        idx = np.flatnonzero(left)
+        if idx.size < MIN_REMAINING:
+            break
+        pick = rng.choice(idx, min(N_SAMPLE, idx.size), replace=False)
+        best = _best_plane(Pf[pick], Nf[pick], hf[pick], None if rf is None else rf[pick], rng)
+        if best is None:
+            break
+        n, c, tol = best
+        near = (np.abs(Pf @ n - c) <= tol(rf)).reshape(valid.shape) & left
+        agree = (np.abs(Nf @ n) >= cos_max).reshape(valid.shape)
+        on = near & np.where(has_n, agree, True)
+        if grow:
+            for _ in range(N_GROW):
+                on |= near & (_neighbour_count(on) >= 3)
+            on |= left & (_neighbour_count(on) >= 5)
+        if np.sum(on) < MIN_FRACTION * np.sum(left) or np.sum(on) < MIN_FRACTION / 2 * np.sum(valid):
+            break
+        if np.sum(on & has_n & agree) < MIN_AGREE * np.sum(on & has_n):
+            break  # a curved surface's band (normals tilting across it), not a plane
+        if np.sum(has_n & left & ~on) < MIN_REMAINING:
+            break  # the scan is this plane: nothing to set it aside for
+        removed |= on
+        planes.append((n, c, int(np.sum(on))))
+    return removed, planes
