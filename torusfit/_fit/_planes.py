@@ -1,27 +1,38 @@
-"""Large planes in a scan (a table, a wall, an occluding board), set aside
-before the fit.
+"""Large planes in a scan (a table, a floor, a wall, an occluding board), set
+aside before the fit.
 
 A torus seen beside a plane that fills most of the image is a small minority
 of the returns: the least-median scores of the automatic start need a torus
 majority, and the robust scale of the least-squares stages would be the
 plane's. So the pixels of a dominant plane are found first and left out of
-both. The detector is a RANSAC on oriented points: every sampled point with
-a normal is a plane hypothesis (a one-point minimal set); a hypothesis's
-consensus is the sampled points within ``tau`` of it whose normals agree to
-within :data:`MAX_ANGLE_DEG` (points without a normal count on distance
-alone); the best is refitted to its consensus (PCA), and ``tau`` is set to
-:data:`N_SIGMA` robust standard deviations of the consensus's distances, twice.
+both.
 
-A torus cannot pass as a large plane: its meridian curvature is ``1/r``
-everywhere, so the points within the normal-angle gate of any plane are a
-band around one parallel of the tube, a small share of its returns (well
-under :data:`MIN_FRACTION` of them). A plane is set aside only if it holds at
-least :data:`MIN_FRACTION` of the valid returns and at least
-:data:`MIN_REMAINING` pixels with normals are left beside it (else the scan
-*is* the plane, and the start's degeneracy test must see it). In an image,
-a pixel most of whose 8 neighbours are on the plane goes with it: an outlier
-return among a board's pixels is then no torus evidence either.
+* **Hypotheses.** A RANSAC on oriented points: every sampled point with a
+  normal is a plane hypothesis (a one-point minimal set); its consensus is
+  the sampled points within a loose tolerance (2% of the sample's spread)
+  whose normals agree within :data:`MAX_ANGLE_DEG` (points without a normal
+  count on distance alone).
+* **Refinement.** The best is refitted to its consensus (PCA) twice, with
+  the tolerance set to :data:`N_SIGMA` robust standard deviations of the
+  consensus's distances; given the sensor's range to each point, in range
+  bins, interpolated and extrapolated along the last slope (sensor noise
+  grows with range, as its square for Kinect-like sensors).
+* **Growth (images).** Pixels within the tolerance join the plane whatever
+  their normals when 3 of their 8 neighbours are on it (:data:`N_GROW`
+  steps: noisy normals of far or grazing floors), and a pixel 5 of whose 8
+  neighbours are on it joins whatever its depth (an outlier return among a
+  board's pixels is no torus evidence either).
+* **Acceptance.** A plane is set aside only if it holds at least
+  :data:`MIN_FRACTION` of the remaining returns and half that of all of
+  them; if at least :data:`MIN_AGREE` of its pixels with normals agree with
+  it, so a curved surface's band does not pass (a thin tube seen from above
+  lies within noise of a plane over most of its width, but its normals tilt
+  across the band); and if at least :data:`MIN_REMAINING` pixels with
+  normals are left beside it (else the scan *is* the plane, and the start's
+  degeneracy test must see it).
 
+Where a torus rests on the plane, its pixels within the plane's tolerance of
+it go with the plane (about 1% of a tyre's at 2.7 m with Kinect noise).
 This runs in NumPy, outside ``jit``, on the valid points only.
 """
 

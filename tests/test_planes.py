@@ -1,0 +1,103 @@
+"""Large planes set aside before a fit: tables, walls, occluding boards.
+
+The scans come from data_synth, whose label image says which pixels are the
+torus (0) and which another surface (1), so the mask is checked pixel by
+pixel against the scene, not against the detector's own output.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import data_synth
+import torusfit
+from torusfit._fit._normals import normals_from_depth
+from torusfit._fit._planes import plane_pixels
+
+
+def _mask(scan, **kwargs):
+    o, d = (jnp.asarray(x, jnp.float32) for x in scan.rays())
+    depth = np.asarray(scan.depth, np.float32)
+    valid = np.isfinite(depth)
+    P, N, has_n = normals_from_depth(o, d, jnp.asarray(depth))
+    ranges = np.where(valid, depth * np.linalg.norm(np.asarray(d), axis=-1), 0)
+    mask, planes = plane_pixels(np.asarray(P), np.asarray(N), np.asarray(has_n), valid, ranges=ranges,
+                                image=True, **kwargs)
+    label = np.asarray(scan.label)
+    return mask, planes, valid & (label == 0), valid & (label > 0)
+
+
+@pytest.mark.parametrize(
+    "preset, seed, options",
+    [
+        ("o_ring", 0, dict(background=True)),  # a table filling 98% of the image, close range
+        ("tyre", 1, dict(background=True)),  # a floor to the horizon, Kinect noise growing as z^2
+        ("pipe_elbow", 0, dict(background=True)),  # a wall behind
+        ("random", 3, dict(visible=1 / 3)),  # a board in front, hiding two thirds of the torus
+    ],
+)
+def test_planes_are_found_and_the_torus_is_spared(preset, seed, options):
+    scan = data_synth.synth(preset, seed=seed, **options)
+    mask, planes, torus, other = _mask(scan)
+    assert 1 <= len(planes) <= 2
+    assert np.sum(mask & other) >= 0.98 * np.sum(other), (np.sum(mask & other), np.sum(other))
+    # Where a torus rests on the plane, its pixels within the plane's noise
+    # of it go too (1% of the tyre's, at 2.7 m with Kinect noise).
+    assert np.sum(mask & torus) <= 0.02 * np.sum(torus), (np.sum(mask & torus), np.sum(torus))
+
+
+@pytest.mark.parametrize(
+    "preset, seed",
+    [
+        ("o_ring", 1),  # a thin tube seen from above: at this noise most of it is within noise of a plane
+        ("tyre", 0),
+        ("random", 0),
+        ("elliptical", 0),
+        ("pipe_elbow", 1),
+    ],
+)
+def test_a_torus_alone_is_not_a_plane(preset, seed):
+    scan = data_synth.synth(preset, seed=seed)
+    mask, planes, torus, other = _mask(scan)
+    assert not np.any(other)
+    assert planes == [] and not np.any(mask)
+
+
+def test_a_scan_of_only_a_plane_keeps_it():
+    # Nothing would be left to fit: the plane stays, for the start's degeneracy test.
+    W, H, f = 120, 90, 100.0
+    u, v = np.meshgrid(np.arange(W) - W / 2, np.arange(H) - H / 2)
+    d = np.stack([u / f, v / f, np.ones_like(u)], -1)
+    n = np.array([0.2, -0.3, 1.0]) / math.sqrt(1.13)
+    depth = 1.5 / (d @ n) + np.random.default_rng(0).normal(0, 1e-3, u.shape)
+    P = d * depth[..., None]
+    mask, planes = plane_pixels(P, np.broadcast_to(n, P.shape), np.ones(u.shape, bool),
+                                np.ones(u.shape, bool), image=True)
+    assert planes == [] and not np.any(mask)
+
+
+def test_fit_through_an_occluding_board():
+    # Two thirds of the torus behind a board that is in the data (90% of the
+    # returns, with 2% outliers): the board is set aside, the torus fitted.
+    scan = data_synth.synth("random", seed=3, visible=1 / 3)
+    o, d = (x.astype(jnp.float32) for x in scan.rays())
+    depth = np.asarray(scan.depth, np.float32)
+    label = np.asarray(scan.label)
+    assert np.sum(label == 1) > 4 * np.sum(label == 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", torusfit.FitWarning)
+        res = torusfit.fit(o, d, depth)
+    assert bool(res.converged), res.message
+    t, tr = res.torus, scan.truth
+    size = float(tr.R + tr.r1)
+    assert float(jnp.linalg.norm(t.center - tr.center)) < 0.01 * size
+    assert math.degrees(math.acos(min(1.0, abs(float(jnp.dot(t.axis, tr.axis)))))) < 1
+    assert abs(float(t.R / tr.R) - 1) < 0.02 and abs(float(t.r1 / tr.r1) - 1) < 0.03
+    inl = np.asarray(res.inliers)
+    assert not np.any(inl & (label == 1))
+    assert np.sum(inl & (label == 0)) > 0.8 * np.sum(np.isfinite(depth) & (label == 0))
