@@ -363,15 +363,27 @@ def _point_normal(C, A, R, r1, r2, o, d, t, hit):
 
 def _check_rays(origins, directions, caller="intersect"):
     for name, x in (("origins", origins), ("directions", directions)):
-        if jnp.shape(x)[-1:] != (3,):
+        if isinstance(x, tuple):
+            if len(x) != 3:
+                raise ValueError(f"{caller}: {name} as components must be 3 arrays, got {len(x)}")
+        elif jnp.shape(x)[-1:] != (3,):
             raise ValueError(f"{caller}: {name} must have shape (..., 3), got {jnp.shape(x)}")
+
+
+def _ray_shape(x):
+    """The batch shape of rays ``(..., 3)`` or of a 3-tuple of components."""
+    if isinstance(x, tuple):
+        return jnp.broadcast_shapes(*(jnp.shape(c) for c in x))
+    return x.shape[:-1]
 
 
 def _prepare(torus, origins, directions, t_min, t_max, caller):
     """Checked rays and torus fields in one floating dtype, and the broadcast batch shape."""
     _check_rays(origins, directions, caller)
     segment = None
-    leaves = [torus.center, torus.axis, torus.R, torus.r1, torus.r2, origins, directions]
+    rays = [*origins] if isinstance(origins, tuple) else [origins]
+    rays += [*directions] if isinstance(directions, tuple) else [directions]
+    leaves = [torus.center, torus.axis, torus.R, torus.r1, torus.r2, *rays]
     if torus.sweep is not None:
         leaves += [torus.ref_dir, torus.sweep]
     dtype = jnp.result_type(*leaves, jnp.float32)
@@ -379,17 +391,17 @@ def _prepare(torus, origins, directions, t_min, t_max, caller):
         dtype = jnp.result_type(float)
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     C, A, R, r1, r2 = map(cast, (torus.center, torus.axis, torus.R, torus.r1, torus.r2))
-    o, d = cast(origins), cast(directions)
+    o, d = (tuple(map(cast, x)) if isinstance(x, tuple) else cast(x) for x in (origins, directions))
     if torus.sweep is not None:
         segment = (cast(torus.ref_dir), cast(torus.sweep))
     try:
         shape = jnp.broadcast_shapes(
-            o.shape[:-1], d.shape[:-1], C.shape[:-1], A.shape[:-1], R.shape, r1.shape, r2.shape,
+            _ray_shape(o), _ray_shape(d), C.shape[:-1], A.shape[:-1], R.shape, r1.shape, r2.shape,
             jnp.shape(t_min), jnp.shape(t_max),
         )
     except ValueError as err:
         raise ValueError(
-            f"{caller}: batch shapes do not broadcast: origins {o.shape}, directions {d.shape}, "
+            f"{caller}: batch shapes do not broadcast: origins {_ray_shape(o)}, directions {_ray_shape(d)}, "
             f"torus center {C.shape}, R {R.shape}, r1 {r1.shape}, r2 {r2.shape}"
         ) from err
     t_min, t_max = cast(t_min), cast(t_max)
@@ -507,7 +519,10 @@ def _tiled_hit(shape, n, args):
 
 
 def _ray_components(x, shape):
-    """Contiguous x/y/z components of rays ``x`` broadcast to ``shape + (3,)``."""
+    """Contiguous x/y/z components of rays ``x`` (``(..., 3)`` or already
+    components) broadcast to ``shape``."""
+    if isinstance(x, tuple):
+        return tuple(jnp.broadcast_to(c, shape) for c in x)
     return _components(jnp.broadcast_to(x, shape + (3,)))
 
 
@@ -549,7 +564,8 @@ def first_crossing(
     point and normal. With ``entries_only`` only points where the ray
     *enters* the solid torus count (crossings where it leaves are skipped).
     Differentiable as :func:`intersect`'s ``t``; no tiling or sharding
-    (meant for use inside a traced fit)."""
+    (meant for use inside a traced fit). The rays may also be given as
+    3-tuples of x/y/z component arrays."""
     args, shape, _ = _prepare(torus, origins, directions, t_min, math.inf, "first_crossing")
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
     o, d = _ray_components(o, shape), _ray_components(d, shape)

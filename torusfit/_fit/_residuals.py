@@ -22,22 +22,35 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .._distance import signed_distance
-from .._intersect import first_crossing
+from .._intersect import _axpy, _components, _dot, first_crossing
 from .._torus import Torus
 
 LOSSES = ("huber", "cauchy", "linear")
 
 
-def _radial_gap(torus: Torus, p):
-    """Distance from ``p`` to the surface along the meridian ray from the
-    tube's centre circle: ``|(rho - R, y)| (1 - 1 / sqrt(q))``, ``q`` the
-    normalised implicit value. Exact for circular sections, a close and
-    cheap stand-in for elliptical ones; zero exactly on the surface."""
-    A = torus.axis / jnp.linalg.norm(torus.axis)
-    P = p - torus.center
-    y = P @ A
-    Dp = P - y[..., None] * A
-    rho2 = jnp.sum(Dp * Dp, -1)
+def ray_components(x):
+    """Rays ``(N, 3)`` as contiguous x/y/z component arrays (a 3-tuple of
+    them passes through): split once, outside the solver's loop."""
+    return _components(x)
+
+
+def _frame(torus: Torus, o, d):
+    """The unit axis and ``Q = o - C`` as x/y/z components."""
+    an = jnp.sqrt(_dot(torus.axis, torus.axis))
+    A = tuple(torus.axis[i] / an for i in range(3))
+    Q = tuple(o[i] - torus.center[i] for i in range(3))
+    return A, Q
+
+
+def _radial_gap(torus: Torus, A, P):
+    """Distance from ``P`` (relative to the centre, components) to the surface
+    along the meridian ray from the tube's centre circle:
+    ``|(rho - R, y)| (1 - 1 / sqrt(q))``, ``q`` the normalised implicit value.
+    Exact for circular sections, a close and cheap stand-in for elliptical
+    ones; zero exactly on the surface."""
+    y = _dot(P, A)
+    Dp = _axpy(-y, A, P)
+    rho2 = _dot(Dp, Dp)
     rho = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1))
     a, b = rho - torus.R, y
     n2 = a * a + b * b
@@ -47,28 +60,26 @@ def _radial_gap(torus: Torus, p):
     return jnp.where(pos, n * (1 - jax.lax.rsqrt(jnp.where(pos, q, 1))), -torus.r1)
 
 
-def _q_slope(torus: Torus, o, d, t):
+def _q_slope(torus: Torus, A, Q, d, t, inv_dn):
     """``(q', q'')`` of ``q = (rho - R)^2 / r1^2 + y^2 / r2^2`` along the ray
     at ``t``, in closed form, and the step limit (the torus size in ``t``)."""
-    A = torus.axis / jnp.linalg.norm(torus.axis)
-    Q = o - torus.center
-    v = d @ A
-    dp = d - v[..., None] * A
-    a = jnp.sum(dp * dp, -1)
+    v = _dot(d, A)
+    dp = _axpy(-v, A, d)
+    a = _dot(dp, dp)
     k1, k2 = 1 / torus.r1**2, 1 / torus.r2**2
-    P = Q + t[..., None] * d
-    y = P @ A
-    Pp = P - y[..., None] * A
-    rho2 = jnp.sum(Pp * Pp, -1)
+    P = _axpy(t, d, Q)
+    y = _dot(P, A)
+    Pp = _axpy(-y, A, P)
+    rho2 = _dot(Pp, Pp)
     pos = rho2 > 0
     inv_rho = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, rho2, 1)), 0)
     rho = rho2 * inv_rho
-    drho = jnp.sum(Pp * dp, -1) * inv_rho
+    drho = _dot(Pp, dp) * inv_rho
     d2rho = (a - drho * drho) * inv_rho
     w = rho - torus.R
     q1 = 2 * (k1 * w * drho + k2 * y * v)
     q2 = 2 * (k1 * (drho * drho + w * d2rho) + k2 * v * v)
-    size = (torus.R + jnp.maximum(torus.r1, torus.r2)) * jax.lax.rsqrt(jnp.sum(d * d, -1))
+    size = (torus.R + jnp.maximum(torus.r1, torus.r2)) * inv_dn
     return q1, q2, size
 
 
@@ -77,9 +88,10 @@ def _newton_step(q1, q2, size):
     return jnp.clip(jnp.where(ok, -q1 / jnp.where(ok, q2, 1), 0), -size, size)
 
 
-def _closest_approach(torus: Torus, o, d, t0, n_steps: int = 3):
+def _closest_approach(torus: Torus, o, d, t0, inv_dn, n_steps: int = 3):
     """``t`` of the minimum of ``q`` along the ray near ``t0``: Newton on
-    ``q'``, steps limited to the torus size.
+    ``q'``, steps limited to the torus size; also returns the unit axis and
+    the point there relative to the centre (components).
 
     The iterations run without derivatives; one last step, differentiated
     with ``q''`` held fixed, carries them: at the stationary point that is
@@ -87,30 +99,36 @@ def _closest_approach(torus: Torus, o, d, t0, n_steps: int = 3):
     of one evaluation rather than ``n_steps`` (the Jacobian is built in
     forward mode, one tangent per parameter)."""
     frozen, o0, d0 = jax.lax.stop_gradient((torus, o, d))
+    A0, Q0 = _frame(frozen, o0, d0)
     t = jax.lax.stop_gradient(t0)
     for _ in range(n_steps):
-        t = t + _newton_step(*_q_slope(frozen, o0, d0, t))
-    q1, q2, size = _q_slope(torus, o, d, t)
-    return t + _newton_step(q1, jax.lax.stop_gradient(q2), jax.lax.stop_gradient(size))
+        t = t + _newton_step(*_q_slope(frozen, A0, Q0, d0, t, inv_dn))
+    A, Q = _frame(torus, o, d)
+    q1, q2, size = _q_slope(torus, A, Q, d, t, inv_dn)
+    t = t + _newton_step(q1, jax.lax.stop_gradient(q2), jax.lax.stop_gradient(size))
+    return t, A, _axpy(t, d, Q)
 
 
 def depth_residuals(
     torus: Torus,
-    origins: Float[Array, "N 3"],
-    directions: Float[Array, "N 3"],
+    origins: Float[Array, "N 3"] | tuple,
+    directions: Float[Array, "N 3"] | tuple,
     depth: Float[Array, " N"],
     valid: Bool[Array, " N"],
 ) -> Float[Array, " N"]:
     """``t_model - depth`` per ray, continued smoothly across misses (see the
-    module docstring); zero where ``valid`` is False."""
+    module docstring); zero where ``valid`` is False. The rays may come as
+    x/y/z component arrays (see :func:`ray_components`), which XLA on CPU
+    runs faster."""
+    o, d = ray_components(origins), ray_components(directions)
     t_safe = jnp.where(valid, depth, 1)
-    o = jnp.where(valid[:, None], origins, 0)
-    d = jnp.where(valid[:, None], directions, 1)
+    o = tuple(jnp.where(valid, x, 0) for x in o)
+    d = tuple(jnp.where(valid, x, 1) for x in d)
     # The model's first crossing after a tube radius in front of the
     # measurement: parts of the model further in front (the missing part of
     # a segment's ring, seen through) do not shadow the measured surface.
-    dn = jnp.linalg.norm(d, axis=-1)
-    tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) / dn
+    inv_dn = jax.lax.rsqrt(_dot(d, d))
+    tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) * inv_dn
     t_min = jnp.maximum(t_safe - tube, 0)
     # Any crossing, not only entries into the solid: a measured point on the
     # inner wall of a pipe elbow, seen through its cut end, is where the ray
@@ -119,9 +137,8 @@ def depth_residuals(
     t_hit = first_crossing(torus, o, d, t_min=t_min)
     hit = jnp.isfinite(t_hit)
     hit_res = jnp.where(hit, t_hit, t_safe) - t_safe
-    t_c = _closest_approach(torus, o, d, t_safe)
-    p_c = o + t_c[:, None] * d
-    gap = _radial_gap(torus, p_c) / dn
+    t_c, A, P_c = _closest_approach(torus, o, d, t_safe, inv_dn)
+    gap = _radial_gap(torus, A, P_c) * inv_dn
     miss_res = (t_c - t_safe) + gap
     r = jnp.where(hit, hit_res, miss_res)
     return jnp.where(valid & jnp.isfinite(r), r, 0)

@@ -23,7 +23,7 @@ import optimistix as optx
 
 from .._torus import Torus
 from . import _params
-from ._residuals import depth_residuals, mad_scale, point_residuals, robust
+from ._residuals import depth_residuals, mad_scale, point_residuals, ray_components, robust
 from ._result import (
     FLAG_FEW_INLIERS,
     FLAG_ILL_CONDITIONED,
@@ -144,6 +144,9 @@ def fit_core(
     dtype = init.center.dtype
     n_valid = jnp.sum(valid)
     resid = _residual_fn(kind)
+    first = data[0][jnp.argmax(valid)]  # a ray origin (or point) of the first measurement
+    if kind == "depth":  # split the rays into components once, not in every step
+        data = (ray_components(data[0]), ray_components(data[1]), data[2])
 
     def robust_sigma(torus, r, mask):
         """MAD scale of the residuals ``r`` over ``mask``, floored at 1e-7 of the size."""
@@ -181,7 +184,6 @@ def fit_core(
     start = _params.from_theta(_params.to_theta(init, elliptical), init.axis, elliptical)
     carry = (start, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
     torus, status, steps = jax.lax.fori_loop(0, 2, one_pass, carry)
-    first = data[0][jnp.argmax(valid)]  # a ray origin (or point) of the first measurement
     torus = _canonical_sign(torus, first if kind == "depth" else None)
 
     # 3. Inliers, noise scale, covariance in the reporting basis.
