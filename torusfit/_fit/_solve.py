@@ -47,17 +47,25 @@ _TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
 
 
 def _tolerances(dtype):
-    return (1e-5, 1e-7) if jnp.finfo(dtype).bits <= 32 else (1e-8, 1e-10)
+    """``(rtol, atol)`` of the scaled problem (see :func:`_solve`): steps below
+    ``atol`` of the torus size and residual changes below ``atol`` of the
+    measurement scale end a solve. In float32 the depth itself is exact to
+    about 1.3e-7 of that scale, so a smaller ``atol`` waits on rounding noise."""
+    return (1e-5, 5e-7) if jnp.finfo(dtype).bits <= 32 else (1e-8, 1e-11)
 
 
 def _solver(name: str, dtype):
+    # The Cauchy test on the RMS, not the largest, change: a few grazing
+    # rays, whose depth moves 1/cos(incidence) times faster, and rays that
+    # switch between crossings kept float32 solves stepping at rounding noise
+    # (25-45 steps a fit rather than 10-20, for the same answer).
     rtol, atol = _tolerances(dtype)
     if name == "levenberg-marquardt":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm)
     if name == "dogleg":
-        return optx.Dogleg(rtol=rtol, atol=atol)
+        return optx.Dogleg(rtol=rtol, atol=atol, norm=optx.rms_norm)
     if name == "gauss-newton":
-        return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=lx.QR())
+        return optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.QR())
     raise ValueError(f"solver must be one of {SOLVERS}, got {name!r}")
 
 
@@ -65,32 +73,43 @@ def _residual_fn(kind: str):
     return depth_residuals if kind == "depth" else point_residuals
 
 
-def _solve(theta0, axis0, data, mask, delta, *, kind, elliptical, loss, solver, backend, max_steps):
-    """One robust least-squares solve; returns ``(theta, status, steps)``."""
+def _solve(theta0, axis0, data, mask, delta, extent, *, kind, elliptical, loss, solver, backend, max_steps):
+    """One robust least-squares solve; returns ``(theta, status, steps)``.
+
+    optimistix sees a scaled problem: the step ``u = (theta - theta0) / S``
+    with ``S`` the torus size for the centre and 1 for the angles and log
+    radii, and the residuals divided by ``extent`` (the size of the
+    measurements' coordinates). Both are then dimensionless, so one
+    ``atol`` means the same in metres or millimetres, and the residual
+    criterion sits above float32's rounding of the depth."""
     resid = _residual_fn(kind)
     dtype = theta0.dtype
     # optimistix makes its damping and step-size scalars with jnp.array(1.0),
     # which is float64 under x64: keep the parameter vector in that default
     # dtype too (and the residuals in the data's), or its linear solves see
     # mixed structures. The residuals are computed in the data's dtype.
-    theta0 = theta0.astype(jnp.result_type(float))
+    wide = jnp.result_type(float)
+    size = jnp.exp(theta0[5]) + jnp.exp(theta0[6])
+    S = jnp.ones_like(theta0).at[:3].set(size).astype(wide)
+    theta0 = theta0.astype(wide)
 
-    def fn(theta, args):
+    def fn(u, args):
         data, mask, delta = args
-        torus = _params.from_theta(theta.astype(dtype), axis0, elliptical)
-        return robust(resid(torus, *data, mask), loss, delta).astype(theta.dtype)
+        torus = _params.from_theta((theta0 + S * u).astype(dtype), axis0, elliptical)
+        return (robust(resid(torus, *data, mask), loss, delta) / extent).astype(u.dtype)
 
     args = (data, mask, delta)
+    u0 = jnp.zeros_like(theta0)
     if backend == "jaxopt":
         from ._jaxopt import least_squares
 
-        theta, ok, steps = least_squares(fn, theta0, args, max_steps=max_steps)
+        u, ok, steps = least_squares(fn, u0, args, max_steps=max_steps)
         status = jnp.where(ok, optx.RESULTS.successful._value, optx.RESULTS.max_steps_reached._value)
-        return theta.astype(dtype), status, steps
+        return (theta0 + S * u).astype(dtype), status, steps
     sol = optx.least_squares(
-        fn, _solver(solver, dtype), theta0, args, max_steps=max_steps, throw=False
+        fn, _solver(solver, dtype), u0, args, max_steps=max_steps, throw=False
     )
-    return sol.value.astype(dtype), sol.result._value, sol.stats["num_steps"]
+    return (theta0 + S * sol.value).astype(dtype), sol.result._value, sol.stats["num_steps"]
 
 
 def _canonical_sign(torus: Torus, toward) -> Torus:
@@ -177,7 +196,11 @@ def fit_core(
         # The linear loss is plain least squares: it keeps every measurement.
         mask = valid if loss == "linear" else jnp.where(i == 0, valid, valid & keep)
         delta = scale_of(current, r, mask)
-        theta, status, k = solve(_params.to_theta(current, elliptical), current.axis, data, mask, delta)
+        extent = current.R + current.r1 + jnp.linalg.norm(current.center - first)
+        theta, status, k = solve(
+            _params.to_theta(current, elliptical), current.axis, data, mask, delta,
+            jax.lax.stop_gradient(extent),
+        )
         new = _params.from_theta(theta, current.axis, elliptical)
         return new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32)
 
