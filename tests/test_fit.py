@@ -201,3 +201,28 @@ def test_compiled_sizes_cover_the_rays_with_little_padding():
     waste = [(b - n) / b for n, b in zip(range(1, 70_000, 37), sizes) if n > 8192]
     assert max(waste) <= 0.2
     assert len(set(sizes)) <= 16  # few distinct compilations up to 70k rays
+
+
+def test_coarse_first_pass_reaches_the_full_data_answer():
+    # A first pass on a strided subset (coarse to fine) must not change the
+    # answer: the second pass refits all measurements from there.
+    scan = data_synth.synth("random", seed=0)  # Gaussian noise, ~2800 rays
+    o, d = scan.rays()
+    z = np.asarray(scan.depth, np.float32).reshape(-1)
+    ok = np.isfinite(z)
+    o = jnp.asarray(np.asarray(o, np.float32).reshape(-1, 3)[ok])
+    d = jnp.asarray(np.asarray(d, np.float32).reshape(-1, 3)[ok])
+    z = jnp.asarray(z[ok])
+    tr = scan.truth
+    start = Torus(jnp.asarray(tr.center, jnp.float32) + 0.01 * float(tr.R), jnp.asarray(tr.axis, jnp.float32),
+                  1.03 * float(tr.R), 0.97 * float(tr.r1), 0.97 * float(tr.r1))
+    valid = jnp.ones(z.shape, bool)
+    full = torusfit.fit_core((o, d, z), valid, start, jax.random.key(0))
+    coarse = torusfit.fit_core((o, d, z), valid, start, jax.random.key(0), coarse=512)
+    assert bool(full.converged) and bool(coarse.converged), (full.message, coarse.message)
+    a = np.asarray(torusfit._fit._params.report_vector(full.torus, False))
+    b = np.asarray(torusfit._fit._params.report_vector(coarse.torus, False))
+    assert np.all(np.abs(a - b)[[0, 1, 2, 5, 6]] < 0.05 * np.asarray(full.stderr)[[0, 1, 2, 5, 6]]), (a, b)
+    # (the report vectors give the axis as angles at their own axis: compare the axes)
+    angle = math.acos(min(1.0, float(jnp.dot(full.torus.axis, coarse.torus.axis))))
+    assert angle < 0.05 * float(jnp.min(full.stderr[3:5])), angle

@@ -16,17 +16,21 @@ import pytest
 
 import data_synth
 import torusfit
-from torusfit._fit._normals import normals_from_depth
+from torusfit._fit._api import N_NORMALS, _normals_at_pixels, _pixel_sample
 from torusfit._fit._planes import plane_pixels
 
 
 def _mask(scan, **kwargs):
+    # As fit() calls it: normals at a sample of 8192 pixels, distances at all.
     o, d = (jnp.asarray(x, jnp.float32) for x in scan.rays())
     depth = np.asarray(scan.depth, np.float32)
     valid = np.isfinite(depth)
-    P, N, has_n = normals_from_depth(o, d, jnp.asarray(depth))
+    sample = _pixel_sample(valid, min(N_NORMALS, valid.size))
+    rows, cols = np.divmod(sample, depth.shape[1])
+    _, N, has_n = _normals_at_pixels(o, d, jnp.asarray(depth), rows, cols)
+    P = np.asarray(o) + np.where(valid, depth, 0)[..., None] * np.asarray(d)
     ranges = np.where(valid, depth * np.linalg.norm(np.asarray(d), axis=-1), 0)
-    mask, planes = plane_pixels(np.asarray(P), np.asarray(N), np.asarray(has_n), valid, ranges=ranges,
+    mask, planes = plane_pixels(P, valid, sample, np.asarray(N), np.asarray(has_n), ranges=ranges,
                                 image=True, **kwargs)
     label = np.asarray(scan.label)
     return mask, planes, valid & (label == 0), valid & (label > 0)
@@ -76,8 +80,9 @@ def test_a_scan_of_only_a_plane_keeps_it():
     n = np.array([0.2, -0.3, 1.0]) / math.sqrt(1.13)
     depth = 1.5 / (d @ n) + np.random.default_rng(0).normal(0, 1e-3, u.shape)
     P = d * depth[..., None]
-    mask, planes = plane_pixels(P, np.broadcast_to(n, P.shape), np.ones(u.shape, bool),
-                                np.ones(u.shape, bool), image=True)
+    sample = np.arange(u.size)
+    mask, planes = plane_pixels(P, np.ones(u.shape, bool), sample, np.tile(n, (u.size, 1)),
+                                np.ones(u.size, bool), image=True)
     assert planes == [] and not np.any(mask)
 
 

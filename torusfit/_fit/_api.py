@@ -18,7 +18,7 @@ import numpy as np
 from .._sharding import padded_size, ray_mesh, shard_rays
 from .._torus import Torus
 from ._init import initial_guess
-from ._normals import normals_from_depth, normals_from_points
+from ._normals import normals_at_pixels, normals_from_depth, normals_from_points
 from ._planes import plane_pixels
 from ._residuals import LOSSES
 from ._result import FLAG_DEGENERATE_START, FLAG_MISMATCH, FitResult
@@ -113,14 +113,33 @@ def _start(points, normals, nvalid, model, key, init):
     return best[0], best[1].degenerate
 
 
-def _set_planes_aside(points, normals, nvalid, valid, ranges=None, image=False):
-    """``valid`` and ``nvalid`` without the pixels of large planes
-    (:func:`torusfit._fit._planes.plane_pixels`)."""
-    on_plane, _ = plane_pixels(points, normals, nvalid, valid, ranges=ranges, image=image)
+def _set_planes_aside(points, valid, sample, normals, has_normal, ranges=None, image=False):
+    """``valid`` and the sample's ``has_normal`` without the measurements on
+    large planes (:func:`torusfit._fit._planes.plane_pixels`)."""
+    on_plane, _ = plane_pixels(points, valid, sample, normals, has_normal, ranges=ranges, image=image)
     if not on_plane.any():
-        return valid, nvalid
-    keep = jnp.asarray(~on_plane)
-    return valid & keep, nvalid & keep
+        return jnp.asarray(valid), has_normal
+    keep = ~on_plane
+    return jnp.asarray(valid & keep), has_normal & jnp.asarray(keep.reshape(-1)[sample])
+
+
+# Pixels of an image at which the automatic start and the plane finder get
+# normals (all of them in smaller images): a sample costs a fraction of the
+# whole image (0.5 s at 640x480).
+N_NORMALS = 8192
+
+
+def _pixel_sample(valid: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
+    """``size`` flat indices of ``valid`` pixels: distinct while there are
+    that many, else all of them and random repeats."""
+    idx = np.flatnonzero(valid)
+    rng = np.random.default_rng(seed)
+    if idx.size >= size:
+        return np.sort(rng.choice(idx, size, replace=False))
+    return np.concatenate([idx, rng.choice(idx, size - idx.size)])
+
+
+_normals_at_pixels = jax.jit(normals_at_pixels, static_argnames=("radius", "n_irls", "orient"))
 
 
 def _bucket(n: int) -> int:
@@ -263,17 +282,26 @@ def fit(
     valid = _valid(o, d, depth)
     key = jax.random.key(0) if key is None else key
     k_init, k_fit = jax.random.split(key)
-    if depth.ndim >= 2:
-        points, normals, nvalid = normals_from_depth(o, d, jnp.where(valid, depth, jnp.nan))
-        nvalid = nvalid & valid
+    # Normals (for the start and the plane finder) at a sample of the pixels
+    # of one image, at all pixels of several views, from neighbours for flat rays.
+    valid_np = np.asarray(valid)
+    points = jnp.where(valid[..., None], o + depth[..., None] * d, jnp.nan)
+    if depth.ndim == 2:
+        sample = _pixel_sample(valid_np, min(N_NORMALS, valid_np.size))
+        rows, cols = np.divmod(sample, depth.shape[1])
+        _, normals, nvalid = _normals_at_pixels(o, d, jnp.where(valid, depth, jnp.nan), rows, cols)
     else:
-        points = o + depth[:, None] * d
-        normals, nvalid = normals_from_points(np.asarray(jnp.where(valid[:, None], points, jnp.nan)))
-        normals, nvalid = jnp.asarray(normals, depth.dtype), jnp.asarray(nvalid) & valid
+        sample = np.flatnonzero(valid_np)
+        if depth.ndim > 2:
+            _, normals, nvalid = normals_from_depth(o, d, jnp.where(valid, depth, jnp.nan))
+        else:
+            normals, nvalid = normals_from_points(np.asarray(points))
+            normals, nvalid = jnp.asarray(normals, depth.dtype), jnp.asarray(nvalid)
+        normals, nvalid = normals.reshape(-1, 3)[sample], nvalid.reshape(-1)[sample]
     if remove_planes:
-        ranges = jnp.where(valid, depth * jnp.linalg.norm(d, axis=-1), 0)
-        valid, nvalid = _set_planes_aside(points, normals, nvalid, valid, ranges, image=depth.ndim >= 2)
-    start, degenerate = _start(points, normals, nvalid, model, k_init, init)
+        ranges = np.asarray(jnp.where(valid, depth * jnp.linalg.norm(d, axis=-1), 0))
+        valid, nvalid = _set_planes_aside(points, valid_np, sample, normals, nvalid, ranges, image=depth.ndim >= 2)
+    start, degenerate = _start(points.reshape(-1, 3)[sample], normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
     result = _run_core(
@@ -331,7 +359,9 @@ def fit_points(
             raise ValueError(f"fit_points: normals of shape {nrm.shape} do not match points {pts.shape}")
         nvalid = valid & jnp.all(jnp.isfinite(nrm), -1)
     if remove_planes:
-        valid, nvalid = _set_planes_aside(pts, nrm, nvalid, valid)
+        sample = np.flatnonzero(np.asarray(valid))
+        valid, nv = _set_planes_aside(pts, np.asarray(valid), sample, nrm[sample], nvalid[sample])
+        nvalid = nvalid.at[sample].set(nv)
     key = jax.random.key(0) if key is None else key
     k_init, k_fit = jax.random.split(key)
     start, degenerate = _start(pts, nrm, nvalid, model, k_init, init)

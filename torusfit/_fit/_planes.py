@@ -17,14 +17,14 @@ both.
   consensus's distances; given the sensor's range to each point, in range
   bins, interpolated and extrapolated along the last slope (sensor noise
   grows with range, as its square for Kinect-like sensors).
-* **Growth (images).** Pixels within the tolerance join the plane whatever
-  their normals when 3 of their 8 neighbours are on it (:data:`N_GROW`
-  steps: noisy normals of far or grazing floors), and a pixel 5 of whose 8
-  neighbours are on it joins whatever its depth (an outlier return among a
-  board's pixels is no torus evidence either).
+* **The mask.** Every valid point within the tolerance is on the plane,
+  and in an image so is a pixel 5 of whose 8 neighbours are (an outlier
+  return among a board's pixels is no torus evidence either). Normals are
+  needed only at the sample: at a few thousand pixels they cost a fraction
+  of a full image's.
 * **Acceptance.** A plane is set aside only if it holds at least
   :data:`MIN_FRACTION` of the remaining returns and half that of all of
-  them; if at least :data:`MIN_AGREE` of its pixels with normals agree with
+  them; if at least :data:`MIN_AGREE` of its sampled pixels with normals agree with
   it, so a curved surface's band does not pass (a thin tube seen from above
   lies within noise of a plane over most of its width, but its normals tilt
   across the band); and if at least :data:`MIN_REMAINING` pixels with
@@ -52,7 +52,6 @@ N_SIGMA = 3.5
 N_HYPOTHESES = 64
 N_SAMPLE = 4096
 N_BINS = 8  # range bins of the tolerance
-N_GROW = 3  # growth steps into neighbouring pixels within the tolerance
 
 
 def _refit(P, w):
@@ -143,18 +142,20 @@ def _neighbour_count(mask):
     return count
 
 
-def plane_pixels(points, normals, has_normal, valid, *, ranges=None, image: bool, max_planes: int = 2, seed: int = 0):
+def plane_pixels(points, valid, sample, normals, has_normal, *, ranges=None, image: bool, max_planes: int = 2,
+                 seed: int = 0):
     """Which measurements lie on large planes (see the module docstring).
 
     Arguments:
-        points, normals: ``(..., 3)``; ``normals`` are used where ``has_normal``.
-        has_normal, valid: ``(...)`` boolean masks.
+        points: ``(..., 3)``, every measurement; ``valid``: ``(...)`` which.
+        sample: ``(K,)`` flat indices of valid measurements whose normals
+            are known (repeats allowed): the planes are hypothesised and
+            judged on them, then applied to all points.
+        normals, has_normal: ``(K, 3)`` and ``(K,)`` at ``sample``.
         ranges: ``(...)`` the sensor's distance to each point, if known: the
             tolerance may then grow with it (sensor noise does).
-        image: the last two axes are image rows and columns (then the plane
-            grows into neighbouring pixels within its tolerance whatever
-            their normals, and takes a pixel most of whose 8 neighbours are
-            on it).
+        image: the last two axes are image rows and columns (then a pixel
+            5 of whose 8 neighbours are on the plane is on it too).
         max_planes: at most this many planes, largest first.
         seed: the sampling's seed (the result is deterministic).
 
@@ -162,42 +163,41 @@ def plane_pixels(points, normals, has_normal, valid, *, ranges=None, image: bool
         ``(mask, planes)``: a boolean mask shaped like ``valid``, and the
         planes set aside as ``(normal, offset, n_pixels)``.
     """
-    P = np.asarray(points, np.float64)
-    N = np.asarray(normals, np.float64)
     valid = np.asarray(valid, bool)
-    has_n = np.asarray(has_normal, bool) & valid & np.all(np.isfinite(N), -1)
-    N = np.where(has_n[..., None], N, 0.0)
-    P = np.where(valid[..., None], P, 0.0)
+    Pf = np.where(valid[..., None], np.asarray(points, np.float64), 0.0).reshape(-1, 3)
+    vf = valid.reshape(-1)
+    S = np.asarray(sample, np.int64).reshape(-1)
+    Ns = np.asarray(normals, np.float64).reshape(-1, 3)
+    hs = np.asarray(has_normal, bool).reshape(-1) & vf[S] & np.all(np.isfinite(Ns), -1)
+    Ns = np.where(hs[:, None], Ns, 0.0)
     rf = None if ranges is None else np.where(valid, np.asarray(ranges, np.float64), 0.0).reshape(-1)
-    Pf, Nf, hf = P.reshape(-1, 3), N.reshape(-1, 3), has_n.reshape(-1)
     rng = np.random.default_rng(seed)
     cos_max = math.cos(math.radians(MAX_ANGLE_DEG))
-    grow = image and valid.ndim >= 2
-    removed = np.zeros(valid.shape, bool)
+    removed = np.zeros(vf.shape, bool)
     planes = []
     for _ in range(max_planes):
-        left = valid & ~removed
-        idx = np.flatnonzero(left)
-        if idx.size < MIN_REMAINING:
+        left = vf & ~removed
+        cand = np.flatnonzero(left[S])
+        if np.sum(left) < MIN_REMAINING or cand.size == 0:
             break
-        pick = rng.choice(idx, min(N_SAMPLE, idx.size), replace=False)
-        best = _best_plane(Pf[pick], Nf[pick], hf[pick], None if rf is None else rf[pick], rng)
+        pick = rng.choice(cand, min(N_SAMPLE, cand.size), replace=False)
+        best = _best_plane(Pf[S[pick]], Ns[pick], hs[pick], None if rf is None else rf[S[pick]], rng)
         if best is None:
             break
         n, c, tol = best
-        near = (np.abs(Pf @ n - c) <= tol(rf)).reshape(valid.shape) & left
-        agree = (np.abs(Nf @ n) >= cos_max).reshape(valid.shape)
-        on = near & np.where(has_n, agree, True)
-        if grow:
-            for _ in range(N_GROW):
-                on |= near & (_neighbour_count(on) >= 3)
-            on |= left & (_neighbour_count(on) >= 5)
-        if np.sum(on) < MIN_FRACTION * np.sum(left) or np.sum(on) < MIN_FRACTION / 2 * np.sum(valid):
+        on = left & (np.abs(Pf @ n - c) <= tol(rf))
+        if image and valid.ndim >= 2:
+            on_img, left_img = on.reshape(valid.shape), left.reshape(valid.shape)
+            on = (on_img | (left_img & (_neighbour_count(on_img) >= 5))).reshape(-1)
+        if np.sum(on) < MIN_FRACTION * np.sum(left) or np.sum(on) < MIN_FRACTION / 2 * np.sum(vf):
             break
-        if np.sum(on & has_n & agree) < MIN_AGREE * np.sum(on & has_n):
+        s_on = on[S] & hs
+        if np.sum(s_on & (np.abs(Ns @ n) >= cos_max)) < MIN_AGREE * np.sum(s_on):
             break  # a curved surface's band (normals tilting across it), not a plane
-        if np.sum(has_n & left & ~on) < MIN_REMAINING:
+        s_left = left[S]
+        rest = np.sum(hs & s_left & ~on[S]) / max(np.sum(s_left), 1) * np.sum(left)
+        if rest < MIN_REMAINING:
             break  # the scan is this plane: nothing to set it aside for
         removed |= on
         planes.append((n, c, int(np.sum(on))))
-    return removed, planes
+    return removed.reshape(valid.shape), planes

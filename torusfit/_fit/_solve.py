@@ -3,11 +3,13 @@
 Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
 
 1. A robust solve from the start, with the noise scale from the start's
-   residuals (MAD).
-2. The same solve again with the axis basis re-centred at that solution,
-   without the gross outliers of that solution (beyond ``REJECT`` robust
-   standard deviations) and the scale re-estimated from the rest (one
-   ``fori_loop`` over the two passes, so the solver is compiled once).
+   residuals (MAD); on an evenly strided subset of ``coarse`` measurements
+   when there are more (coarse to fine).
+2. The same solve again on all measurements, with the axis basis re-centred
+   at that solution, without the gross outliers of that solution (beyond
+   ``REJECT`` robust standard deviations) and the scale re-estimated from
+   the rest (with both passes on all measurements, one ``fori_loop``, so the
+   solver is compiled once).
 3. Uncertainty: the exact Jacobian of the raw residuals over the inliers at
    the solution, in the reporting basis (see :class:`FitResult`).
 """
@@ -42,6 +44,8 @@ REJECT = 3.0
 # smallest singular value exceeds this many machine epsilons of its largest
 # (the covariance is then accurate to about 1%).
 COND_LIMIT = 100.0
+# Above this many measurements the first pass runs on this many of them.
+COARSE = 8192
 # Huber's and Cauchy's tuning constants (95% efficiency at the normal).
 _TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
 
@@ -125,7 +129,7 @@ def _canonical_sign(torus: Torus, toward) -> Torus:
 
 @functools.partial(
     jax.jit,
-    static_argnames=("kind", "model", "loss", "solver", "backend", "max_steps"),
+    static_argnames=("kind", "model", "loss", "solver", "backend", "max_steps", "coarse"),
 )
 def fit_core(
     data: tuple,
@@ -140,6 +144,7 @@ def fit_core(
     solver: str = "levenberg-marquardt",
     backend: str = "optimistix",
     max_steps: int = 100,
+    coarse: int = COARSE,
 ) -> FitResult:
     """Fit a torus to flat measurements, starting from ``init``.
 
@@ -153,6 +158,9 @@ def fit_core(
         loss_scale: where the robust loss turns from quadratic to robust, in
             residual units; ``None`` estimates it (MAD of the residuals).
         kind, model, loss, solver, backend, max_steps: as :func:`torusfit.fit`.
+        coarse: with more than this many measurements the first pass runs
+            on this many of them, evenly strided (coarse to fine); the second
+            pass and the uncertainty always use all of them.
 
     Returns:
         A :class:`FitResult` (``inliers`` of shape ``(N,)``, ``seconds`` NaN).
@@ -181,11 +189,14 @@ def fit_core(
         max_steps=max_steps,
     )
 
-    # 1-2. Two passes of one robust solve (traced and compiled once): the
-    # first from the start, with the noise scale of the start's residuals;
-    # the second with the axis basis re-centred at the first's solution and
-    # the scale re-estimated there.
-    def one_pass(i, carry):
+    # 1-2. Two passes of one robust solve: the first from the start, with
+    # the noise scale of the start's residuals; the second with the axis
+    # basis re-centred at the first's solution and the scale re-estimated
+    # there. Above ``coarse`` measurements the first pass runs on an evenly
+    # strided subset of them (coarse to fine: it takes most of the steps,
+    # the second starts near the answer); else both run on all of them in
+    # one loop (traced and compiled once).
+    def one_pass(i, carry, data=data, valid=valid):
         current, _, steps = carry
         # With a robust loss the second pass drops gross outliers (beyond
         # REJECT robust standard deviations of the first pass's solution):
@@ -206,7 +217,13 @@ def fit_core(
 
     start = _params.from_theta(_params.to_theta(init, elliptical), init.axis, elliptical)
     carry = (start, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
-    torus, status, steps = jax.lax.fori_loop(0, 2, one_pass, carry)
+    n = valid.shape[0]
+    if n > coarse:
+        sub = jnp.arange(coarse) * (n // coarse)
+        carry = one_pass(0, carry, jax.tree_util.tree_map(lambda x: x[sub], data), valid[sub])
+        torus, status, steps = one_pass(1, carry)
+    else:
+        torus, status, steps = jax.lax.fori_loop(0, 2, one_pass, carry)
     torus = _canonical_sign(torus, first if kind == "depth" else None)
 
     # 3. Inliers, noise scale, covariance in the reporting basis.
