@@ -284,24 +284,27 @@ def fit(
     k_init, k_fit = jax.random.split(key)
     # Normals (for the start and the plane finder) at a sample of the pixels
     # of one image, at all pixels of several views, from neighbours for flat rays.
+    # (Every array keeps a size fixed by the input's shape, so a new scan of
+    # the same size compiles nothing.)
     valid_np = np.asarray(valid)
     points = jnp.where(valid[..., None], o + depth[..., None] * d, jnp.nan)
     if depth.ndim == 2:
         sample = _pixel_sample(valid_np, min(N_NORMALS, valid_np.size))
         rows, cols = np.divmod(sample, depth.shape[1])
         _, normals, nvalid = _normals_at_pixels(o, d, jnp.where(valid, depth, jnp.nan), rows, cols)
+        sampled = points.reshape(-1, 3)[sample]
     else:
-        sample = np.flatnonzero(valid_np)
+        sample = np.arange(valid_np.size)
         if depth.ndim > 2:
             _, normals, nvalid = normals_from_depth(o, d, jnp.where(valid, depth, jnp.nan))
         else:
             normals, nvalid = normals_from_points(np.asarray(points))
             normals, nvalid = jnp.asarray(normals, depth.dtype), jnp.asarray(nvalid)
-        normals, nvalid = normals.reshape(-1, 3)[sample], nvalid.reshape(-1)[sample]
+        normals, nvalid, sampled = normals.reshape(-1, 3), nvalid.reshape(-1), points.reshape(-1, 3)
     if remove_planes:
         ranges = np.asarray(jnp.where(valid, depth * jnp.linalg.norm(d, axis=-1), 0))
         valid, nvalid = _set_planes_aside(points, valid_np, sample, normals, nvalid, ranges, image=depth.ndim >= 2)
-    start, degenerate = _start(points.reshape(-1, 3)[sample], normals, nvalid, model, k_init, init)
+    start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
     result = _run_core(
@@ -359,9 +362,7 @@ def fit_points(
             raise ValueError(f"fit_points: normals of shape {nrm.shape} do not match points {pts.shape}")
         nvalid = valid & jnp.all(jnp.isfinite(nrm), -1)
     if remove_planes:
-        sample = np.flatnonzero(np.asarray(valid))
-        valid, nv = _set_planes_aside(pts, np.asarray(valid), sample, nrm[sample], nvalid[sample])
-        nvalid = nvalid.at[sample].set(nv)
+        valid, nvalid = _set_planes_aside(pts, np.asarray(valid), np.arange(valid.size), nrm, nvalid)
     key = jax.random.key(0) if key is None else key
     k_init, k_fit = jax.random.split(key)
     start, degenerate = _start(pts, nrm, nvalid, model, k_init, init)
