@@ -86,13 +86,16 @@ def test_bad_input_raises_before_tracing():
     for kwargs, word in [(dict(model="square"), "model"), (dict(loss="l1"), "loss"),
                          (dict(solver="bfgs"), "solver"), (dict(backend="scipy"), "backend"),
                          (dict(backend="jaxopt", solver="dogleg"), "jaxopt"),
-                         (dict(max_steps=0), "max_steps")]:
+                         (dict(max_steps=0), "max_steps"), (dict(remove_planes="no"), "remove_planes")]:
         with pytest.raises(ValueError, match=word):
             torusfit.fit(o, d, np.ones((20, 30)), **kwargs)
     with pytest.raises(ValueError, match="init"):
         torusfit.fit(o, d, np.ones((20, 30)), init="torus")
     with pytest.raises(ValueError, match="points"):
         torusfit.fit_points(np.zeros((100, 2)))
+    with pytest.raises(ValueError, match="coarse"):
+        torusfit.fit_core((jnp.zeros((60, 3)), jnp.ones((60, 3)), jnp.ones(60)), jnp.ones(60, bool),
+                          Torus.circular([0.0, 0, 0], [0, 0, 1.0], 1.0, 0.2), jax.random.key(0), coarse=0)
 
 
 def _small_problem(dtype, seed=3):

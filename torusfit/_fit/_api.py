@@ -31,7 +31,7 @@ class FitWarning(UserWarning):
     """A fit finished without converging (the result says why)."""
 
 
-def _check_options(model, loss, solver, backend, max_steps):
+def _check_options(model, loss, solver, backend, max_steps, remove_planes=True):
     for name, value, allowed in (
         ("model", model, MODELS),
         ("loss", loss, LOSSES),
@@ -44,6 +44,8 @@ def _check_options(model, loss, solver, backend, max_steps):
         raise ValueError("the jaxopt backend has only solver='levenberg-marquardt'")
     if not (isinstance(max_steps, int) and max_steps > 0):
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+    if not isinstance(remove_planes, bool):
+        raise ValueError(f"remove_planes must be True or False, got {remove_planes!r}")
 
 
 def _dtype(*xs):
@@ -277,7 +279,7 @@ def fit(
             than 50 valid values (checked before any tracing).
     """
     start_time = time.perf_counter()
-    _check_options(model, loss, solver, backend, max_steps)
+    _check_options(model, loss, solver, backend, max_steps, remove_planes)
     o, d, depth = _rays(origins, directions, depth)
     valid = _valid(o, d, depth)
     key = jax.random.key(0) if key is None else key
@@ -344,7 +346,7 @@ def fit_points(
         component is positive (there is no camera to face).
     """
     start_time = time.perf_counter()
-    _check_options(model, loss, solver, backend, max_steps)
+    _check_options(model, loss, solver, backend, max_steps, remove_planes)
     pts = jnp.asarray(points)
     pts = pts.astype(_dtype(pts))
     if pts.ndim != 2 or pts.shape[-1] != 3:

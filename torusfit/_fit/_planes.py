@@ -71,9 +71,9 @@ class _Tolerance:
 
     def __init__(self, d, ranges, floor):
         d = np.abs(d)
+        self.at, self.value = None, max(N_SIGMA * 1.4826 * float(np.median(d)), floor)
         n_bins = 1 if ranges is None else int(np.clip(d.size // 200, 1, N_BINS))
         if n_bins == 1:
-            self.at, self.value = None, max(N_SIGMA * 1.4826 * float(np.median(d)), floor)
             return
         edges = np.quantile(ranges, np.linspace(0, 1, n_bins + 1))
         which = np.clip(np.searchsorted(edges, ranges, side="right") - 1, 0, n_bins - 1)
@@ -83,10 +83,8 @@ class _Tolerance:
             if np.sum(sel) >= 20:
                 centres.append(float(np.median(ranges[sel])))
                 sig.append(max(N_SIGMA * 1.4826 * float(np.median(d[sel])), floor))
-        if len(centres) < 2:
-            self.at, self.value = None, max(N_SIGMA * 1.4826 * float(np.median(d)), floor)
-            return
-        self.at, self.value = np.array(centres), np.array(sig)
+        if len(centres) >= 2:
+            self.at, self.value = np.array(centres), np.array(sig)
 
     def __call__(self, ranges):
         if self.at is None:

@@ -28,12 +28,6 @@ from .._torus import Torus
 LOSSES = ("huber", "cauchy", "linear")
 
 
-def ray_components(x):
-    """Rays ``(N, 3)`` as contiguous x/y/z component arrays (a 3-tuple of
-    them passes through): split once, outside the solver's loop."""
-    return _components(x)
-
-
 def _frame(torus: Torus, o, d):
     """The unit axis and ``Q = o - C`` as x/y/z components."""
     an = jnp.sqrt(_dot(torus.axis, torus.axis))
@@ -118,9 +112,9 @@ def depth_residuals(
 ) -> Float[Array, " N"]:
     """``t_model - depth`` per ray, continued smoothly across misses (see the
     module docstring); zero where ``valid`` is False. The rays may come as
-    x/y/z component arrays (see :func:`ray_components`), which XLA on CPU
+    x/y/z component arrays (``torusfit._intersect._components``), which XLA on CPU
     runs faster."""
-    o, d = ray_components(origins), ray_components(directions)
+    o, d = _components(origins), _components(directions)
     t_safe = jnp.where(valid, depth, 1)
     o = tuple(jnp.where(valid, x, 0) for x in o)
     d = tuple(jnp.where(valid, x, 1) for x in d)

@@ -25,7 +25,8 @@ import optimistix as optx
 
 from .._torus import Torus
 from . import _params
-from ._residuals import depth_residuals, mad_scale, point_residuals, ray_components, robust
+from .._intersect import _components
+from ._residuals import depth_residuals, mad_scale, point_residuals, robust
 from ._result import (
     FLAG_FEW_INLIERS,
     FLAG_ILL_CONDITIONED,
@@ -167,13 +168,15 @@ def fit_core(
         Never raises on data: too few valid measurements or a failed solve
         give ``converged=False`` and a message.
     """
+    if not (isinstance(coarse, int) and coarse > 0):
+        raise ValueError(f"fit_core: coarse must be a positive int, got {coarse!r}")
     elliptical = model == "elliptical"
     dtype = init.center.dtype
     n_valid = jnp.sum(valid)
     resid = _residual_fn(kind)
     first = data[0][jnp.argmax(valid)]  # a ray origin (or point) of the first measurement
     if kind == "depth":  # split the rays into components once, not in every step
-        data = (ray_components(data[0]), ray_components(data[1]), data[2])
+        data = (_components(data[0]), _components(data[1]), data[2])
 
     def robust_sigma(torus, r, mask):
         """MAD scale of the residuals ``r`` over ``mask``, floored at 1e-7 of the size."""
