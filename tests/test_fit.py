@@ -227,5 +227,8 @@ def test_coarse_first_pass_reaches_the_full_data_answer():
     b = np.asarray(torusfit._fit._params.report_vector(coarse.torus, False))
     assert np.all(np.abs(a - b)[[0, 1, 2, 5, 6]] < 0.05 * np.asarray(full.stderr)[[0, 1, 2, 5, 6]]), (a, b)
     # (the report vectors give the axis as angles at their own axis: compare the axes)
-    angle = math.acos(min(1.0, float(jnp.dot(full.torus.axis, coarse.torus.axis))))
+    # (from the cross product in float64: acos of a float32 dot product near 1
+    # resolves no angle below ~3e-4 rad)
+    ax, bx = np.asarray(full.torus.axis, np.float64), np.asarray(coarse.torus.axis, np.float64)
+    angle = math.atan2(np.linalg.norm(np.cross(ax, bx)), float(ax @ bx))
     assert angle < 0.05 * float(jnp.min(full.stderr[3:5])), angle

@@ -17,7 +17,9 @@ Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -59,16 +61,55 @@ def _tolerances(dtype):
     return (1e-5, 5e-7) if jnp.finfo(dtype).bits <= 32 else (1e-8, 1e-11)
 
 
+class NoiseFloorTrustRegion(optx.AbstractSearch):
+    """optimistix's classical trust region, except that a step the solver's
+    own Cauchy test would call converged is accepted even where the loss
+    rose: at that scale the change of the loss is rounding noise.
+
+    In float32 the depth of each ray is exact to a few ulps, so near the
+    optimum the loss of a proposed step differs from the current one by
+    rounding alone. The classical test then rejects a Gauss-Newton step
+    smaller than ``atol`` and shrinks the trust region until a step is tiny
+    enough to leave the loss bit-identical: 10-15 wasted steps a solve, each
+    with a Jacobian, ending within ``atol`` of the same point. Accepting that
+    first small step lets the Cauchy test end the solve there. A step is
+    "small" when both it and the change of the residuals it predicts
+    (``J dy``) pass the Cauchy test, so a rejection because the model is
+    wrong (a larger step) is unaffected.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable
+    inner: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
+
+    def init(self, y, f_info_struct):
+        return self.inner.init(y, f_info_struct)
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        step_size, accept, result, new_state = self.inner.step(first_step, y, y_eval, f_info, f_eval_info, state)
+        # The Cauchy test of optimistix's Gauss-Newton solvers (``y`` and the
+        # residuals are single arrays here), on the step and its predicted change.
+        dy = y_eval - y
+        y_scale = self.atol + self.rtol * jnp.abs(y_eval)
+        f_scale = self.atol + self.rtol * jnp.abs(f_info.residual)
+        small = (self.norm(dy / y_scale) < 1) & (self.norm(f_info.jac.mv(dy) / f_scale) < 1)
+        return step_size, accept | small, result, new_state
+
+
 def _solver(name: str, dtype):
     # The Cauchy test on the RMS, not the largest, change: a few grazing
     # rays, whose depth moves 1/cos(incidence) times faster, and rays that
     # switch between crossings kept float32 solves stepping at rounding noise
     # (25-45 steps a fit rather than 10-20, for the same answer).
     rtol, atol = _tolerances(dtype)
+    search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm)
     if name == "levenberg-marquardt":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm)
+        lm = optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm)
+        return eqx.tree_at(lambda s: s.search, lm, search)
     if name == "dogleg":
-        return optx.Dogleg(rtol=rtol, atol=atol, norm=optx.rms_norm)
+        dogleg = optx.Dogleg(rtol=rtol, atol=atol, norm=optx.rms_norm)
+        return eqx.tree_at(lambda s: s.search, dogleg, search)
     if name == "gauss-newton":
         return optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.QR())
     raise ValueError(f"solver must be one of {SOLVERS}, got {name!r}")
