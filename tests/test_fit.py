@@ -11,6 +11,7 @@ import pytest
 import data_synth
 import torusfit
 from torusfit import Torus
+from torusfit._bench.fit import make_case
 
 
 def _errors(result, truth):
@@ -232,3 +233,31 @@ def test_coarse_first_pass_reaches_the_full_data_answer():
     ax, bx = np.asarray(full.torus.axis, np.float64), np.asarray(coarse.torus.axis, np.float64)
     angle = math.atan2(np.linalg.norm(np.cross(ax, bx)), float(ax @ bx))
     assert angle < 0.05 * float(jnp.min(full.stderr[3:5])), angle
+
+
+@pytest.mark.parametrize("solver", ["dogleg", "gauss-newton"])
+def test_solvers_agree_with_levenberg_marquardt(solver):
+    # Each solver, with the trust region that knows float32's noise floor
+    # (LM, dogleg) or without one (Gauss-Newton), reaches the same optimum
+    # on a clean scan. (On a scan of a few hundred rays the first pass's
+    # endpoint decides which rays the second pass rejects, and one
+    # high-leverage ray moves the optimum by a fraction of a stderr.)
+    scan = make_case("clean circular", 0).scan  # the benchmark's: ~12k rays, Gaussian noise
+    o, d = scan.rays()
+    z = np.asarray(scan.depth, np.float32).reshape(-1)
+    ok = np.isfinite(z)
+    o = jnp.asarray(np.asarray(o, np.float32).reshape(-1, 3)[ok])
+    d = jnp.asarray(np.asarray(d, np.float32).reshape(-1, 3)[ok])
+    z = jnp.asarray(z[ok])
+    tr = scan.truth
+    start = Torus(jnp.asarray(tr.center, jnp.float32) - 0.01 * float(tr.R), jnp.asarray(tr.axis, jnp.float32),
+                  0.98 * float(tr.R), 1.02 * float(tr.r1), 1.02 * float(tr.r1))
+    valid = jnp.ones(z.shape, bool)
+    lm = torusfit.fit_core((o, d, z), valid, start, jax.random.key(0))
+    other = torusfit.fit_core((o, d, z), valid, start, jax.random.key(0), solver=solver)
+    assert bool(lm.converged) and bool(other.converged), (lm.message, other.message)
+    a = np.asarray(torusfit._fit._params.report_vector(lm.torus, False))
+    b = np.asarray(torusfit._fit._params.report_vector(other.torus, False))
+    assert np.all(np.abs(a - b)[[0, 1, 2, 5, 6]] < 0.05 * np.asarray(lm.stderr)[[0, 1, 2, 5, 6]]), (a, b)
+    ax, bx = np.asarray(lm.torus.axis, np.float64), np.asarray(other.torus.axis, np.float64)
+    assert math.atan2(np.linalg.norm(np.cross(ax, bx)), float(ax @ bx)) < 0.05 * float(jnp.min(lm.stderr[3:5]))

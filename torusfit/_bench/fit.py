@@ -810,29 +810,42 @@ print("@@R", float(r.torus.R), time.perf_counter() - t0, flush=True)
 """
 
 
-def first_result_seconds(scan) -> tuple[float, float]:
-    """Seconds from starting a new Python process to its first ``fit_scan`` result
-    (parent's view, and the child's own from its first line), no compilation cache."""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "big.npz")
-        torusfit.io.save_scan(path, scan)
-        env = {k: v for k, v in os.environ.items() if "COMPILATION_CACHE" not in k}
-        t0 = time.perf_counter()
-        out = subprocess.run([sys.executable, "-c", _CHILD.format(path=path)], env=env,
-                             capture_output=True, text=True, timeout=900)
-        wall = time.perf_counter() - t0
+def _child_seconds(path: str, env: dict) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _CHILD.format(path=path)], env=env,
+                         capture_output=True, text=True, timeout=900)
+    wall = time.perf_counter() - t0
     m = re.search(r"@@R (\S+) (\S+)", out.stdout)
     if out.returncode != 0 or not m:
         raise RuntimeError(f"the child fit failed: {out.stderr[-2000:]}")
     return wall, float(m.group(2))
 
 
+def first_result_seconds(scan) -> dict:
+    """Seconds from starting a new Python process to its first ``fit_scan``
+    result: without a compilation cache (parent's view, and the child's own
+    from its first line), and in a second process that finds the programs
+    the first one compiled in JAX's persistent cache (as the command line
+    keeps it; an empty cache directory first)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "big.npz")
+        torusfit.io.save_scan(path, scan)
+        env = {k: v for k, v in os.environ.items() if "COMPILATION_CACHE" not in k}
+        wall, child = _child_seconds(path, env)
+        cached = dict(env, JAX_COMPILATION_CACHE_DIR=os.path.join(tmp, "cache"),
+                      JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                      JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+        _child_seconds(path, cached)  # fills the cache
+        warm_wall, _ = _child_seconds(path, cached)
+    return dict(wall=wall, child=child, cached=warm_wall)
+
+
 def run_big(peers: bool, repeats: int, log):
     print("\n## 640 x 480 pipe elbow (307,200 rays, Kinect noise)\n", flush=True)
     scan = big_scan(0)
     n_valid = _n_valid_depth(scan.depth)
-    wall, child = first_result_seconds(scan)
-    log("640x480 fresh process done")
+    first = first_result_seconds(scan)
+    log("640x480 fresh processes done")
     res, _ = fit_case(Case("big", 0, scan, _kinect_sigma, 2e-3), "circular")
     times = []
     for _ in range(repeats):
@@ -863,10 +876,12 @@ def run_big(peers: bool, repeats: int, log):
               _fmt(ee["axis"]), _fmt(ee["R"]), _fmt(ee["r1"]), "yes" if good else "no",
               f"{med / tf:.2f}x" if what != rows[0][0] else "1x"])
     print(f"\n- new process to the first result (python start, imports, load, compile, fit; no "
-          f"compilation cache): **{wall:.1f} s** (the child's own clock: {child:.1f} s); "
+          f"compilation cache): **{first['wall']:.1f} s** (the child's own clock: {first['child']:.1f} s); "
           f"converged {bool(res.converged)}", flush=True)
+    print(f"- a second new process, with the programs the first compiled in JAX's persistent "
+          f"compilation cache (as `torusfit fit` keeps it): **{first['cached']:.1f} s**", flush=True)
     scipy = {what: float(np.median(ts)) for what, ts, _, _ in rows[1:]}
-    return dict(warm=tf, scipy=scipy, first=wall)
+    return dict(warm=tf, scipy=scipy, first=first["wall"], cached=first["cached"])
 
 
 def _describe_failure(f) -> str:
@@ -996,7 +1011,8 @@ def main(argv=None) -> int:
             print(f"- 640 x 480 vs {what}: {sp:.2f}x faster (scipy {secs:.3f} s; target "
                   f">= 3x): {'met' if sp >= 3 else 'MISSED'}")
         print(f"- new process to first result {big['first']:.1f} s (target <= 6 s): "
-              f"{'met' if big['first'] <= 6 else 'MISSED'}")
+              f"{'met' if big['first'] <= 6 else 'MISSED'}; with a persistent compilation "
+              f"cache {big['cached']:.1f} s: {'met' if big['cached'] <= 6 else 'MISSED'}")
 
     failures = [f for rec in records.values() for f in rec.failures]
     if failures:

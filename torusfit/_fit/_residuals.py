@@ -183,10 +183,33 @@ def robust_weights(r: Float[Array, " N"], loss: str, scale) -> Float[Array, " N"
     return 1 / (1 + x * x)
 
 
+def kth_smallest(a: Float[Array, " N"], k) -> Float[Array, ""]:
+    """The ``k``-th smallest (0-based) of the non-negative ``a`` (``inf``
+    allowed), exactly, without a sort: bisection on the bit patterns, which
+    non-negative IEEE floats order as their values, so 31 (float32) or 63
+    (float64) counting passes pin it down. (XLA's CPU sort of 16k values
+    takes ~4 ms, ~10x this.) The derivative goes to that element, as a
+    sort's would."""
+    bits_t = jnp.int32 if a.dtype.itemsize == 4 else jnp.int64
+    bits = jax.lax.bitcast_convert_type(a, bits_t)
+    n_steps = 8 * a.dtype.itemsize - 1
+
+    def step(_, c):
+        lo, hi = c  # count(bits <= lo) <= k < count(bits <= hi)
+        mid = lo + (hi - lo) // 2
+        above = jnp.sum(bits <= mid) > k
+        return jnp.where(above, lo, mid), jnp.where(above, mid, hi)
+
+    lo0 = jnp.asarray(-1, bits_t)
+    _, hi = jax.lax.fori_loop(0, n_steps, step, (lo0, jnp.max(bits)))
+    value = jax.lax.bitcast_convert_type(hi, a.dtype)
+    return jnp.max(jnp.where(a <= value, a, 0))
+
+
 def mad_scale(r: Float[Array, " N"], valid: Bool[Array, " N"]):
-    """Robust standard deviation ``1.4826 * median |r|`` over the valid entries."""
+    """Robust standard deviation ``1.4826 * median |r|`` over the valid
+    entries (the lower median for an even count); 0 without any."""
     a = jnp.where(valid, jnp.abs(r), jnp.inf)
     n = jnp.sum(valid)
-    s = jnp.sort(a)
-    med = jnp.where(n > 0, s[jnp.maximum((n - 1) // 2, 0)], 0)
+    med = jnp.where(n > 0, kth_smallest(a, jnp.maximum((n - 1) // 2, 0)), 0)
     return 1.4826 * med

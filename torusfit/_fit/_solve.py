@@ -61,40 +61,78 @@ def _tolerances(dtype):
     return (1e-5, 5e-7) if jnp.finfo(dtype).bits <= 32 else (1e-8, 1e-11)
 
 
+class _FloorState(eqx.Module):
+    inner: eqx.Module
+    floor: jax.Array
+
+
 class NoiseFloorTrustRegion(optx.AbstractSearch):
-    """optimistix's classical trust region, except that a step the solver's
-    own Cauchy test would call converged is accepted even where the loss
-    rose: at that scale the change of the loss is rounding noise.
+    """optimistix's classical trust region, made aware that float32 rounding
+    limits how well the loss itself can be compared.
 
     In float32 the depth of each ray is exact to a few ulps, so near the
     optimum the loss of a proposed step differs from the current one by
-    rounding alone. The classical test then rejects a Gauss-Newton step
-    smaller than ``atol`` and shrinks the trust region until a step is tiny
+    rounding alone. The classical test then rejects an (accurate)
+    Gauss-Newton step and shrinks the trust region until a step is tiny
     enough to leave the loss bit-identical: 10-15 wasted steps a solve, each
-    with a Jacobian, ending within ``atol`` of the same point. Accepting that
-    first small step lets the Cauchy test end the solve there. A step is
-    "small" when both it and the change of the residuals it predicts
-    (``J dy``) pass the Cauchy test, so a rejection because the model is
-    wrong (a larger step) is unaffected.
+    with a Jacobian, ending where the first rejection was. Here a rejected
+    step is accepted anyway
+
+    - when both it and the change of the residuals it predicts (``J dy``)
+      pass the solver's Cauchy test: the test then ends the solve; or
+    - when both its actual and its predicted change of the loss are within
+      the rounding noise of the loss (``eps sqrt(N)`` of it, N residuals):
+      the step is then the last one (``floor`` is set, and the solvers
+      below end on it). The Gauss-Newton step averages the residuals'
+      rounding over all of them, so it is better than the loss can tell.
+
+    Rejections because the model is wrong (a larger change of the loss) are
+    unaffected.
     """
 
     rtol: float
     atol: float
     norm: Callable
+    eps: float
     inner: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
 
     def init(self, y, f_info_struct):
-        return self.inner.init(y, f_info_struct)
+        return _FloorState(self.inner.init(y, f_info_struct), jnp.array(False))
 
     def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
-        step_size, accept, result, new_state = self.inner.step(first_step, y, y_eval, f_info, f_eval_info, state)
+        step_size, accept, result, inner = self.inner.step(first_step, y, y_eval, f_info, f_eval_info, state.inner)
         # The Cauchy test of optimistix's Gauss-Newton solvers (``y`` and the
         # residuals are single arrays here), on the step and its predicted change.
         dy = y_eval - y
+        r, j_dy = f_info.residual, f_info.jac.mv(dy)
         y_scale = self.atol + self.rtol * jnp.abs(y_eval)
-        f_scale = self.atol + self.rtol * jnp.abs(f_info.residual)
-        small = (self.norm(dy / y_scale) < 1) & (self.norm(f_info.jac.mv(dy) / f_scale) < 1)
-        return step_size, accept | small, result, new_state
+        f_scale = self.atol + self.rtol * jnp.abs(r)
+        small = (self.norm(dy / y_scale) < 1) & (self.norm(j_dy / f_scale) < 1)
+        # Changes of the loss 0.5 |r|^2: the predicted one without the
+        # cancellation of 0.5 (|r + J dy|^2 - |r|^2).
+        loss = 0.5 * jnp.sum(r * r)
+        actual = 0.5 * jnp.sum(f_eval_info.residual**2) - loss
+        predicted = jnp.sum(r * j_dy) + 0.5 * jnp.sum(j_dy * j_dy)
+        noise = self.eps * r.size**0.5 * loss
+        floor = ~accept & ~first_step & (jnp.abs(actual) <= noise) & (jnp.abs(predicted) <= noise)
+        return step_size, accept | small | floor, result, _FloorState(inner, floor)
+
+
+def _ends_at_floor(cls):
+    """``cls`` (an optimistix Gauss-Newton solver) that also ends on a step
+    its :class:`NoiseFloorTrustRegion` took at the noise floor."""
+
+    class Solver(cls):
+        def terminate(self, fn, y, args, options, state, tags):
+            done, result = super().terminate(fn, y, args, options, state, tags)
+            return done | state.search_state.floor, result
+
+    Solver.__name__ = Solver.__qualname__ = cls.__name__
+    return Solver
+
+
+_LevenbergMarquardt = _ends_at_floor(optx.LevenbergMarquardt)
+_Dogleg = _ends_at_floor(optx.Dogleg)
 
 
 def _solver(name: str, dtype):
@@ -103,12 +141,12 @@ def _solver(name: str, dtype):
     # switch between crossings kept float32 solves stepping at rounding noise
     # (25-45 steps a fit rather than 10-20, for the same answer).
     rtol, atol = _tolerances(dtype)
-    search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm)
+    search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm, float(jnp.finfo(dtype).eps))
     if name == "levenberg-marquardt":
-        lm = optx.LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm)
+        lm = _LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm)
         return eqx.tree_at(lambda s: s.search, lm, search)
     if name == "dogleg":
-        dogleg = optx.Dogleg(rtol=rtol, atol=atol, norm=optx.rms_norm)
+        dogleg = _Dogleg(rtol=rtol, atol=atol, norm=optx.rms_norm)
         return eqx.tree_at(lambda s: s.search, dogleg, search)
     if name == "gauss-newton":
         return optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.QR())
@@ -270,20 +308,24 @@ def fit_core(
         torus, status, steps = jax.lax.fori_loop(0, 2, one_pass, carry)
     torus = _canonical_sign(torus, first if kind == "depth" else None)
 
-    # 3. Inliers, noise scale, covariance in the reporting basis.
-    r = resid(torus, *data, valid)
-    inliers = valid & (jnp.abs(r) <= REJECT * robust_sigma(torus, r, valid))
-    if loss == "linear":
-        inliers = valid
-    n_in = jnp.sum(inliers)
-    p = _params.n_params(elliptical)
-    var = jnp.sum(jnp.where(inliers, r * r, 0)) / jnp.maximum(n_in - p, 1)
+    # 3. Inliers, noise scale, covariance in the reporting basis: the
+    # residuals and their exact Jacobian from one evaluation (each row
+    # depends on its own measurement only, so the non-inliers' rows are
+    # zeroed afterwards).
     rep0 = _params.report_vector(torus, elliptical)
 
     def report_resid(q):
-        return resid(_params.from_report(q, torus.axis, elliptical), *data, inliers)
+        r = resid(_params.from_report(q, torus.axis, elliptical), *data, valid)
+        return r, r
 
-    J = jax.jacfwd(report_resid)(rep0)
+    J, r = jax.jacfwd(report_resid, has_aux=True)(rep0)
+    inliers = valid & (jnp.abs(r) <= REJECT * robust_sigma(torus, r, valid))
+    if loss == "linear":
+        inliers = valid
+    J = jnp.where(inliers[:, None], J, 0)
+    n_in = jnp.sum(inliers)
+    p = _params.n_params(elliptical)
+    var = jnp.sum(jnp.where(inliers, r * r, 0)) / jnp.maximum(n_in - p, 1)
     # (J^T J)^-1 from the singular values of J itself, with unit columns
     # (centre in metres, angles in radians): forming J^T J would square the
     # condition number, which float32 cannot afford on a partly seen torus.
