@@ -235,29 +235,39 @@ def test_coarse_first_pass_reaches_the_full_data_answer():
     assert angle < 0.05 * float(jnp.min(full.stderr[3:5])), angle
 
 
-@pytest.mark.parametrize("solver", ["dogleg", "gauss-newton"])
-def test_solvers_agree_with_levenberg_marquardt(solver):
-    # Each solver, with the trust region that knows float32's noise floor
-    # (LM, dogleg) or without one (Gauss-Newton), reaches the same optimum
-    # on a clean scan. (On a scan of a few hundred rays the first pass's
-    # endpoint decides which rays the second pass rejects, and one
-    # high-leverage ray moves the optimum by a fraction of a stderr.)
+def test_float32_solvers_reach_the_float64_optimum():
+    # Each solver in float32, with the trust region that knows float32's
+    # noise floor (LM, dogleg) or without one (Gauss-Newton), reaches the
+    # optimum of a float64 solve of the same data, on a clean scan. (On a
+    # scan of a few hundred rays the first pass's endpoint decides which
+    # rays the second pass rejects, and one high-leverage ray moves the
+    # optimum by a fraction of a stderr.)
     scan = make_case("clean circular", 0).scan  # the benchmark's: ~12k rays, Gaussian noise
     o, d = scan.rays()
     z = np.asarray(scan.depth, np.float32).reshape(-1)
     ok = np.isfinite(z)
-    o = jnp.asarray(np.asarray(o, np.float32).reshape(-1, 3)[ok])
-    d = jnp.asarray(np.asarray(d, np.float32).reshape(-1, 3)[ok])
-    z = jnp.asarray(z[ok])
+    data = (np.asarray(o, np.float32).reshape(-1, 3)[ok], np.asarray(d, np.float32).reshape(-1, 3)[ok], z[ok])
     tr = scan.truth
-    start = Torus(jnp.asarray(tr.center, jnp.float32) - 0.01 * float(tr.R), jnp.asarray(tr.axis, jnp.float32),
-                  0.98 * float(tr.R), 1.02 * float(tr.r1), 1.02 * float(tr.r1))
-    valid = jnp.ones(z.shape, bool)
-    lm = torusfit.fit_core((o, d, z), valid, start, jax.random.key(0))
-    other = torusfit.fit_core((o, d, z), valid, start, jax.random.key(0), solver=solver)
-    assert bool(lm.converged) and bool(other.converged), (lm.message, other.message)
-    a = np.asarray(torusfit._fit._params.report_vector(lm.torus, False))
-    b = np.asarray(torusfit._fit._params.report_vector(other.torus, False))
-    assert np.all(np.abs(a - b)[[0, 1, 2, 5, 6]] < 0.05 * np.asarray(lm.stderr)[[0, 1, 2, 5, 6]]), (a, b)
-    ax, bx = np.asarray(lm.torus.axis, np.float64), np.asarray(other.torus.axis, np.float64)
-    assert math.atan2(np.linalg.norm(np.cross(ax, bx)), float(ax @ bx)) < 0.05 * float(jnp.min(lm.stderr[3:5]))
+
+    def start(dt):
+        return Torus(jnp.asarray(tr.center, dt) - 0.01 * float(tr.R), jnp.asarray(tr.axis, dt),
+                     jnp.asarray(0.98 * float(tr.R), dt), jnp.asarray(1.02 * float(tr.r1), dt),
+                     jnp.asarray(1.02 * float(tr.r1), dt))
+
+    valid = jnp.ones(z[ok].shape, bool)
+    ref = torusfit.fit_core(tuple(jnp.asarray(x, jnp.float64) for x in data), valid, start(jnp.float64),
+                            jax.random.key(0))
+    assert bool(ref.converged), ref.message
+    a = np.asarray(torusfit._fit._params.report_vector(ref.torus, False))
+    se = np.asarray(ref.stderr)
+    for solver in ("levenberg-marquardt", "dogleg", "gauss-newton"):
+        res = torusfit.fit_core(tuple(jnp.asarray(x) for x in data), valid, start(jnp.float32),
+                                jax.random.key(0), solver=solver)
+        assert res.torus.R.dtype == jnp.float32
+        assert bool(res.converged), (solver, res.message)
+        t64 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), res.torus)
+        b = np.asarray(torusfit._fit._params.report_vector(t64, False))
+        assert np.all(np.abs(a - b)[[0, 1, 2, 5, 6]] < 0.05 * se[[0, 1, 2, 5, 6]]), (solver, (a - b) / se)
+        ax, bx = np.asarray(ref.torus.axis, np.float64), np.asarray(res.torus.axis, np.float64)
+        angle = math.atan2(np.linalg.norm(np.cross(ax, bx)), float(ax @ bx))
+        assert angle < 0.05 * float(np.min(se[3:5])), (solver, angle)

@@ -437,6 +437,16 @@ def truth_fit(case: Case, model: str, inliers):
     return _timed(key, lambda: torusfit.fit(o, d, depth, model=model, init=init, loss="linear"))
 
 
+def truth_point_fit(case: Case, model: str, inliers):
+    """``fit_points`` (least squares, point-to-surface) from the truth on the
+    truth-inliers' points: the best the point fit's own estimator does,
+    without the rays that the maximum-likelihood depth fit uses."""
+    pts = np.where(inliers.reshape(-1)[:, None], case.points, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torusfit.FitWarning)
+        return torusfit.fit_points(pts, model=model, init=_full(case.scan.truth), loss="linear")
+
+
 def start_of(case: Case, model: str):
     """The automatic start torusfit's fit began from (as ``torusfit.fit`` builds it)."""
     from torusfit._fit._normals import normals_from_depth, normals_from_points
@@ -670,6 +680,10 @@ class Record:
     z: dict = dataclasses.field(default_factory=lambda: {"torusfit": [], "scipy": [], "cgal": []})
     z_truth: dict = dataclasses.field(default_factory=lambda: {"torusfit": [], "scipy": [], "cgal": []})
     converged: list = dataclasses.field(default_factory=list)
+    # Point clouds: torusfit's z and that of the point fit started at the
+    # truth (the same estimator), paired.
+    z_points: list = dataclasses.field(default_factory=list)
+    z_points_truth: list = dataclasses.field(default_factory=list)
     widened: int = 0
     skipped: int = 0
     failures: list = dataclasses.field(default_factory=list)
@@ -699,6 +713,9 @@ def run_family(name, fam: Family, n: int, peers: bool, cgal_ok: bool, log) -> Re
                 z_ts = param_errors(ts.torus, truth, elliptical) / sd
             except ValueError:
                 pass
+        z_tp = None
+        if fam.gaussian and cov is not None and case.points is not None:
+            z_tp = param_errors(truth_point_fit(case, fam.model, inl).torus, truth, elliptical) / sd
         try:
             res, secs = fit_case(case, fam.model)
             fitted, conv = res.torus, bool(res.converged)
@@ -715,6 +732,9 @@ def run_family(name, fam: Family, n: int, peers: bool, cgal_ok: bool, log) -> Re
             rec.z["torusfit"].append(param_errors(fitted, truth, elliptical) / sd)
             if z_ts is not None:
                 rec.z_truth["torusfit"].append(z_ts)
+            if z_tp is not None:
+                rec.z_points.append(rec.z["torusfit"][-1])
+                rec.z_points_truth.append(z_tp)
         if not good:
             start = None
             try:
@@ -996,6 +1016,10 @@ def main(argv=None) -> int:
                 if r[0] is not None:
                     print(f"- {fam.label}: RMS / truth-start {r[0]:.2f}, worst {r[1]:.2f} "
                           f"({r[2]}) (target <= 1.2): {'met' if r[1] <= 1.2 else 'MISSED'}")
+                r = _rms_ratio(rec.z_points, rec.z_points_truth)
+                if rec.z_points and r[0] is not None:
+                    print(f"  - against the point-to-surface fit started at the truth (the same "
+                          f"estimator, without the rays): {r[0]:.2f}, worst {r[1]:.2f} ({r[2]})")
         secs = [s for rec in records.values() for s in rec.secs["torusfit"] if math.isfinite(s)]
         med = float(np.median(secs))
         worst = max((float(np.nanmedian(rec.secs["torusfit"])), FAMILIES[k].label)
