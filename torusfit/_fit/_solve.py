@@ -141,13 +141,11 @@ def _solver(name: str, dtype):
     # switch between crossings kept float32 solves stepping at rounding noise
     # (25-45 steps a fit rather than 10-20, for the same answer).
     rtol, atol = _tolerances(dtype)
-    search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm, float(jnp.finfo(dtype).eps))
-    if name == "levenberg-marquardt":
-        lm = _LevenbergMarquardt(rtol=rtol, atol=atol, norm=optx.rms_norm)
-        return eqx.tree_at(lambda s: s.search, lm, search)
-    if name == "dogleg":
-        dogleg = _Dogleg(rtol=rtol, atol=atol, norm=optx.rms_norm)
-        return eqx.tree_at(lambda s: s.search, dogleg, search)
+    trust_region = {"levenberg-marquardt": _LevenbergMarquardt, "dogleg": _Dogleg}
+    if name in trust_region:
+        search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm, float(jnp.finfo(dtype).eps))
+        solver = trust_region[name](rtol=rtol, atol=atol, norm=optx.rms_norm)
+        return eqx.tree_at(lambda s: s.search, solver, search)
     if name == "gauss-newton":
         return optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.QR())
     raise ValueError(f"solver must be one of {SOLVERS}, got {name!r}")
