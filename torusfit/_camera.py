@@ -293,6 +293,9 @@ class Camera(eqx.Module):
         Returns:
             ``(origins, directions)``, each of shape ``V + (H, W, 3)``.
         """
+        return _rays(self, bool(unit))
+
+    def _rays(self, unit: bool):
         _, _, _, _, rot, t = self._fields(2)
         d_cam = self.pixel_directions(unit)
         d = jnp.einsum("...ij,...j->...i", rot, d_cam)
@@ -344,3 +347,8 @@ class Camera(eqx.Module):
         z = p[..., 2]
         uv = jnp.stack([fx * p[..., 0] / z + cx, fy * p[..., 1] / z + cy], -1)
         return uv, z
+
+
+# One compiled program per camera shape instead of a dozen eager operations
+# (each compiled on first use in a new process, and dispatched on every call).
+_rays = jax.jit(Camera._rays, static_argnums=1)

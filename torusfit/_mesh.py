@@ -20,9 +20,12 @@ the meridian plane), which the Embree comparison uses as its error bound.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:
+    import trimesh
 
 from ._torus import Torus
 
@@ -190,5 +193,7 @@ def torus_mesh(
             nxt = np.roll(loop, -1)
             fan = np.stack([np.full(len(loop), centre), loop, nxt], -1)
             faces.append(fan[:, ::-1] if flip else fan)
+    import trimesh  # imported on use: it takes ~0.7 s, a third of ``import torusfit``
+
     mesh = trimesh.Trimesh(verts, np.vstack(faces), process=False)
     return mesh

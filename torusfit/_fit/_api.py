@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._sharding import padded_size, ray_mesh, shard_rays
+from .._programs import stored_jit
 from .._torus import Torus
 from ._init import initial_guess
 from ._normals import normals_at_pixels, normals_from_depth, normals_from_points
@@ -54,15 +55,18 @@ def _dtype(*xs):
 
 
 def _rays(origins, directions, depth):
-    depth = jnp.asarray(depth)
-    dt = _dtype(origins, directions, depth)
-    depth = depth.astype(dt)
-    o, d = jnp.asarray(origins, dt), jnp.asarray(directions, dt)
+    """The rays and depths as host (NumPy) arrays of one floating dtype,
+    broadcast to ``depth.shape + (3,)``. The preparation before the jitted
+    stages runs in NumPy: as eager JAX operations it would compile dozens of
+    small programs in a new process and dispatch each one in every fit."""
+    dt = np.dtype(_dtype(origins, directions, depth))
+    depth = np.asarray(depth, dt)
+    o, d = np.asarray(origins, dt), np.asarray(directions, dt)
     for name, x in (("origins", o), ("directions", d)):
         if x.shape[-1:] != (3,):
             raise ValueError(f"fit: {name} must have shape (..., 3), got {x.shape}")
         try:
-            shape = jnp.broadcast_shapes(x.shape, depth.shape + (3,))
+            shape = np.broadcast_shapes(x.shape, depth.shape + (3,))
         except ValueError:
             shape = None
         if shape != depth.shape + (3,):
@@ -70,20 +74,21 @@ def _rays(origins, directions, depth):
                 f"fit: {name} of shape {x.shape} do not match depth of shape {depth.shape} "
                 f"(expected {depth.shape + (3,)})"
             )
-    o = jnp.broadcast_to(o, depth.shape + (3,))
-    d = jnp.broadcast_to(d, depth.shape + (3,))
+    o = np.broadcast_to(o, depth.shape + (3,))
+    d = np.broadcast_to(d, depth.shape + (3,))
     return o, d, depth
 
 
 def _valid(o, d, depth, what="depth"):
-    valid = (
-        jnp.isfinite(depth)
-        & (depth > 0)
-        & jnp.all(jnp.isfinite(o), -1)
-        & jnp.all(jnp.isfinite(d), -1)
-        & (jnp.sum(d * d, -1) > 0)
-    )
-    n = int(jnp.sum(valid))
+    with np.errstate(invalid="ignore", over="ignore"):
+        valid = (
+            np.isfinite(depth)
+            & (depth > 0)
+            & np.all(np.isfinite(o), -1)
+            & np.all(np.isfinite(d), -1)
+            & (np.sum(d * d, -1) > 0)
+        )
+    n = int(np.sum(valid))
     if n == 0:
         raise ValueError(f"fit: no valid {what} (all NaN, non-positive or with bad rays)")
     if n < MIN_VALID:
@@ -102,17 +107,20 @@ def _start(points, normals, nvalid, model, key, init):
         if init.batch_shape != () or init.is_segment:
             raise ValueError("fit: init must be a single, full torus")
         r2 = init.r2 if model == "elliptical" else init.r1
-        return Torus(init.center, init.axis, init.R, init.r1, r2), jnp.asarray(False)
+        return Torus(init.center, init.axis, init.R, init.r1, r2), False
     # A start that looks degenerate may just have drawn poor samples (a small
     # torus beside many outliers): draw again, and keep the best score.
     best = None
-    for k in [key, *jax.random.split(key, START_TRIES - 1)]:
+    for i in range(START_TRIES):
+        if i == 1:  # fresh keys only when a retry needs them
+            retry_keys = jax.random.split(key, START_TRIES - 1)
+        k = key if i == 0 else retry_keys[i - 1]
         guess, info = initial_guess(points, normals, nvalid, model=model, key=k)
         if best is None or float(info.score) < float(best[1].score):
             best = guess, info
         if not bool(info.degenerate):
             break
-    return best[0], best[1].degenerate
+    return best[0], bool(best[1].degenerate)
 
 
 def _set_planes_aside(points, valid, sample, normals, has_normal, ranges=None, image=False):
@@ -120,9 +128,9 @@ def _set_planes_aside(points, valid, sample, normals, has_normal, ranges=None, i
     large planes (:func:`torusfit._fit._planes.plane_pixels`)."""
     on_plane, _ = plane_pixels(points, valid, sample, normals, has_normal, ranges=ranges, image=image)
     if not on_plane.any():
-        return jnp.asarray(valid), has_normal
+        return valid, has_normal
     keep = ~on_plane
-    return jnp.asarray(valid & keep), has_normal & jnp.asarray(keep.reshape(-1)[sample])
+    return valid & keep, np.asarray(has_normal) & keep.reshape(-1)[sample]
 
 
 # Pixels of an image at which the automatic start and the plane finder get
@@ -141,7 +149,7 @@ def _pixel_sample(valid: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
     return np.concatenate([idx, rng.choice(idx, size - idx.size)])
 
 
-_normals_at_pixels = jax.jit(normals_at_pixels, static_argnames=("radius", "n_irls", "orient"))
+_normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orient"))(normals_at_pixels)
 
 
 def _bucket(n: int) -> int:
@@ -164,7 +172,7 @@ def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResu
     mesh = ray_mesh(devices)
     m = padded_size(_bucket(idx.size), mesh)
     take = np.concatenate([idx, np.full(m - idx.size, idx[-1])])
-    data = tuple(shard_rays(jnp.asarray(x)[take], mesh) for x in data)
+    data = tuple(shard_rays(np.asarray(x)[take], mesh) for x in data)
     mask = shard_rays(np.arange(m) < idx.size, mesh)
     result = fit_core(data, mask, start, key, loss_scale, **static)
     inliers = np.zeros(valid.shape, bool)
@@ -203,15 +211,15 @@ def _finish(result: FitResult, degenerate, start_time, shape, depth=None) -> Fit
     if depth is not None:
         noise = depth_noise(depth, np.asarray(result.inliers).reshape(shape))
         mismatch = bool(np.isfinite(noise) and float(result.scale) > MISMATCH_RATIO * noise)
-    flags = result.flags | jnp.where(degenerate, FLAG_DEGENERATE_START, 0) | (FLAG_MISMATCH if mismatch else 0)
+    flags = np.asarray(result.flags) | (FLAG_DEGENERATE_START if degenerate else 0) | (FLAG_MISMATCH if mismatch else 0)
     result = eqx.tree_at(
         lambda r: (r.flags, r.converged, r.seconds, r.inliers),
         result,
         (
-            flags,
-            result.converged & ~degenerate & (not mismatch),
+            jnp.asarray(flags),
+            jnp.asarray(bool(result.converged) and not degenerate and not mismatch),
             jnp.asarray(time.perf_counter() - start_time, result.seconds.dtype),
-            result.inliers.reshape(shape),
+            jnp.asarray(np.asarray(result.inliers).reshape(shape)),
         ),
     )
     if not bool(result.converged):
@@ -288,24 +296,25 @@ def fit(
     # of one image, at all pixels of several views, from neighbours for flat rays.
     # (Every array keeps a size fixed by the input's shape, so a new scan of
     # the same size compiles nothing.)
-    valid_np = np.asarray(valid)
-    points = jnp.where(valid[..., None], o + depth[..., None] * d, jnp.nan)
+    points = np.where(valid[..., None], o + np.where(valid, depth, 0)[..., None] * d, np.nan).astype(depth.dtype)
+    depth_nan = np.where(valid, depth, np.nan).astype(depth.dtype)
     if depth.ndim == 2:
-        sample = _pixel_sample(valid_np, min(N_NORMALS, valid_np.size))
+        sample = _pixel_sample(valid, min(N_NORMALS, valid.size))
         rows, cols = np.divmod(sample, depth.shape[1])
-        _, normals, nvalid = _normals_at_pixels(o, d, jnp.where(valid, depth, jnp.nan), rows, cols)
+        _, normals, nvalid = _normals_at_pixels(o, d, depth_nan, rows, cols)
         sampled = points.reshape(-1, 3)[sample]
     else:
-        sample = np.arange(valid_np.size)
+        sample = np.arange(valid.size)
         if depth.ndim > 2:
-            _, normals, nvalid = normals_from_depth(o, d, jnp.where(valid, depth, jnp.nan))
+            _, normals, nvalid = normals_from_depth(o, d, depth_nan)
         else:
-            normals, nvalid = normals_from_points(np.asarray(points))
-            normals, nvalid = jnp.asarray(normals, depth.dtype), jnp.asarray(nvalid)
-        normals, nvalid, sampled = normals.reshape(-1, 3), nvalid.reshape(-1), points.reshape(-1, 3)
+            normals, nvalid = normals_from_points(points)
+            normals = normals.astype(depth.dtype)
+        normals, nvalid, sampled = np.reshape(normals, (-1, 3)), np.reshape(nvalid, -1), points.reshape(-1, 3)
+    normals, nvalid = np.asarray(normals), np.asarray(nvalid)
     if remove_planes:
-        ranges = np.asarray(jnp.where(valid, depth * jnp.linalg.norm(d, axis=-1), 0))
-        valid, nvalid = _set_planes_aside(points, valid_np, sample, normals, nvalid, ranges, image=depth.ndim >= 2)
+        ranges = np.where(valid, depth * np.linalg.norm(d, axis=-1), 0)
+        valid, nvalid = _set_planes_aside(points, valid, sample, normals, nvalid, ranges, image=depth.ndim >= 2)
     start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
@@ -347,22 +356,21 @@ def fit_points(
     """
     start_time = time.perf_counter()
     _check_options(model, loss, solver, backend, max_steps, remove_planes)
-    pts = jnp.asarray(points)
-    pts = pts.astype(_dtype(pts))
+    pts = np.asarray(points, np.dtype(_dtype(points)))
     if pts.ndim != 2 or pts.shape[-1] != 3:
         raise ValueError(f"fit_points: points must have shape (N, 3), got {pts.shape}")
-    valid = jnp.all(jnp.isfinite(pts), -1)
-    n = int(jnp.sum(valid))
+    valid = np.all(np.isfinite(pts), -1)
+    n = int(np.sum(valid))
     if n < MIN_VALID:
         raise ValueError(f"fit_points: only {n} finite points; at least {MIN_VALID} are needed")
     if normals is None:
-        nrm, nvalid = normals_from_points(np.asarray(pts))
-        nrm, nvalid = jnp.asarray(nrm, pts.dtype), jnp.asarray(nvalid) & valid
+        nrm, nvalid = normals_from_points(pts)
+        nrm, nvalid = nrm.astype(pts.dtype), np.asarray(nvalid) & valid
     else:
-        nrm = jnp.asarray(normals, pts.dtype)
+        nrm = np.asarray(normals, pts.dtype)
         if nrm.shape != pts.shape:
             raise ValueError(f"fit_points: normals of shape {nrm.shape} do not match points {pts.shape}")
-        nvalid = valid & jnp.all(jnp.isfinite(nrm), -1)
+        nvalid = valid & np.all(np.isfinite(nrm), -1)
     if remove_planes:
         valid, nvalid = _set_planes_aside(pts, np.asarray(valid), np.arange(valid.size), nrm, nvalid)
     key = jax.random.key(0) if key is None else key
@@ -370,7 +378,7 @@ def fit_points(
     start, degenerate = _start(pts, nrm, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, pts.dtype), start)
     result = _run_core(
-        (jnp.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale, devices,
+        (np.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale, devices,
         kind="points", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
     return _finish(result, degenerate, start_time, valid.shape)
@@ -380,7 +388,7 @@ def fit_scan(scan, **kwargs) -> FitResult:
     """Fit a loaded scan (:func:`torusfit.io.load_scan`): its rays and depth,
     z-depth or range as the file says. Keyword arguments as :func:`fit`."""
     o, d = scan.rays()
-    return fit(o, d, jnp.asarray(scan.depth), **kwargs)
+    return fit(o, d, scan.depth, **kwargs)
 
 
 def fit_many(origins, directions, depth, **kwargs) -> list[FitResult]:

@@ -65,6 +65,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
 from .._distance import signed_distance
+from .._programs import stored_jit
 from .._torus import Torus
 from ._normals import normals_at_pixels
 
@@ -615,7 +616,7 @@ def _core(
     return out, info
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC + ("n_points",))
+@stored_jit("initial_guess", static_argnames=_STATIC + ("n_points",))
 def _from_points(points, normals, valid, key, *, n_points, **static):
     P = points.reshape(-1, 3)
     Nrm = normals.reshape(-1, 3)

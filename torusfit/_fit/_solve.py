@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
+from .._programs import stored_jit
 from .._torus import Torus
 from . import _params
 from .._intersect import _components
@@ -205,10 +206,7 @@ def _canonical_sign(torus: Torus, toward) -> Torus:
     return Torus(torus.center, axis, torus.R, torus.r1, torus.r2)
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("kind", "model", "loss", "solver", "backend", "max_steps", "coarse"),
-)
+@stored_jit("fit_core", static_argnames=("kind", "model", "loss", "solver", "backend", "max_steps", "coarse"))
 def fit_core(
     data: tuple,
     valid,

@@ -1,0 +1,96 @@
+"""The traced programs kept beside JAX's persistent compilation cache
+(torusfit._programs): a program read back from disk must give the jitted
+function's results, and anything unusual must fall back to plain jit."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from torusfit import Torus
+from torusfit._programs import StoredProgram, store_dir
+
+
+def _model(torus, x, key, *, power):
+    """A small program with a pytree argument and output, a key and a static option."""
+    noise = jax.random.normal(key, x.shape, x.dtype)
+    return {"y": torus.R * x**power + noise, "sum": jnp.sum(x)}, torus
+
+
+@pytest.fixture
+def cache_dir(tmp_path):
+    old = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    try:
+        yield tmp_path
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+
+
+def _args():
+    torus = Torus(center=jnp.zeros(3), axis=jnp.array([0.0, 0.0, 1.0]), R=2.0, r1=0.5, r2=0.5)
+    return torus, jnp.linspace(0.0, 1.0, 16), jax.random.key(3)
+
+
+def test_off_without_the_compilation_cache():
+    old = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        assert store_dir() is None
+        prog = StoredProgram(_model, "model")
+        out, _ = prog(*_args(), power=2)
+        assert out["y"].shape == (16,)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+
+
+def test_a_program_read_back_gives_the_jitted_results(cache_dir):
+    ref, ref_torus = jax.jit(_model, static_argnames="power")(*_args(), power=2)
+    first = StoredProgram(_model, "model", ("power",))
+    out1, _ = first(*_args(), power=2)
+    files = sorted((cache_dir / "torusfit-programs").glob("model-*.pkl"))
+    assert len(files) == 1
+    # A fresh instance (as in a new process) reads the file instead of tracing.
+    second = StoredProgram(_model, "model", ("power",))
+    second._fun = None  # tracing it now would fail
+    out2, torus2 = second(*_args(), power=2)
+    for out in (out1, out2):
+        np.testing.assert_array_equal(out["y"], ref["y"])
+        np.testing.assert_array_equal(out["sum"], ref["sum"])
+    assert isinstance(torus2, Torus) and float(torus2.R) == float(ref_torus.R)
+    # Another static option, shape or dtype is another program.
+    second._fun = _model
+    second(*_args(), power=3)
+    torus, x, key = _args()
+    second(torus, x[:8], key, power=2)
+    assert len(list((cache_dir / "torusfit-programs").glob("model-*.pkl"))) == 3
+
+
+def test_traced_calls_and_broken_files_fall_back_to_jit(cache_dir):
+    prog = StoredProgram(_model, "model", ("power",))
+    torus, x, key = _args()
+    # Under a transformation nothing is stored, and gradients work.
+    g = jax.grad(lambda x: prog(torus, x, key, power=2)[0]["sum"])(x)
+    np.testing.assert_allclose(g, np.ones(16))
+    assert not (cache_dir / "torusfit-programs").exists()
+    ref, _ = prog(torus, x, key, power=2)
+    (path,) = (cache_dir / "torusfit-programs").glob("model-*.pkl")
+    path.write_bytes(b"not a program")
+    fresh = StoredProgram(_model, "model", ("power",))
+    out, _ = fresh(torus, x, key, power=2)
+    np.testing.assert_array_equal(out["y"], ref["y"])
+    assert path.read_bytes() != b"not a program"  # replaced by a good one
+
+
+def test_option_errors_reach_the_caller(cache_dir):
+    def checked(x, *, n):
+        if n < 0:
+            raise ValueError("n must be >= 0")
+        return x * n
+
+    prog = StoredProgram(checked, "checked", ("n",))
+    with pytest.raises(ValueError, match="n must be"):
+        prog(jnp.ones(3), n=-1)
+    np.testing.assert_array_equal(prog(jnp.ones(3), n=2), 2 * np.ones(3))
