@@ -509,7 +509,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="results, JSON lines (.jsonl); '-' for stdout")
     f.add_argument("--model", choices=MODELS, default="circular",
                    help="circular (7 parameters) or elliptical (8: r1 radial, r2 axial)")
-    f.add_argument("--loss", choices=LOSSES, default="huber", help="robust loss (default huber)")
+    f.add_argument("--loss", choices=LOSSES, default="cauchy", help="robust loss (default cauchy)")
     f.add_argument("--loss-scale", type=float, default=None,
                    help="where the loss turns robust, in --unit (default: estimated)")
     f.add_argument("--solver", choices=SOLVERS, default="levenberg-marquardt")

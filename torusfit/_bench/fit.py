@@ -420,10 +420,10 @@ def fit_case(case: Case, model: str):
     """torusfit's own fit of a case (``fit_scan`` or ``fit_points``), warm-timed."""
     if case.points is not None:
         n = int(np.sum(np.all(np.isfinite(case.points), -1)))
-        key = ("points", model, "huber", case.points.shape, _bucket(n))
+        key = ("points", model, "cauchy", case.points.shape, _bucket(n))
         return _timed(key, lambda: torusfit.fit_points(case.points, model=model))
     depth = case.scan.depth
-    key = ("depth", model, "huber", depth.shape, _bucket(_n_valid_depth(depth)))
+    key = ("depth", model, "cauchy", depth.shape, _bucket(_n_valid_depth(depth)))
     return _timed(key, lambda: torusfit.fit_scan(case.scan, model=model))
 
 
@@ -845,8 +845,9 @@ def first_result_seconds(scan) -> dict:
     """Seconds from starting a new Python process to its first ``fit_scan``
     result: without a compilation cache (parent's view, and the child's own
     from its first line), and in a second process that finds the programs
-    the first one compiled in JAX's persistent cache (as the command line
-    keeps it; an empty cache directory first)."""
+    the first one traced and compiled in JAX's persistent cache (as the
+    command line keeps it, with torusfit's exported programs beside it:
+    :mod:`torusfit._programs`; an empty cache directory first)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "big.npz")
         torusfit.io.save_scan(path, scan)
@@ -898,8 +899,9 @@ def run_big(peers: bool, repeats: int, log):
     print(f"\n- new process to the first result (python start, imports, load, compile, fit; no "
           f"compilation cache): **{first['wall']:.1f} s** (the child's own clock: {first['child']:.1f} s); "
           f"converged {bool(res.converged)}", flush=True)
-    print(f"- a second new process, with the programs the first compiled in JAX's persistent "
-          f"compilation cache (as `torusfit fit` keeps it): **{first['cached']:.1f} s**", flush=True)
+    print(f"- a second new process, with the programs the first traced and compiled in JAX's "
+          f"persistent compilation cache (as `torusfit fit` keeps it): **{first['cached']:.1f} s**",
+          flush=True)
     scipy = {what: float(np.median(ts)) for what, ts, _, _ in rows[1:]}
     return dict(warm=tf, scipy=scipy, first=first["wall"], cached=first["cached"])
 

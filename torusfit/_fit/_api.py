@@ -234,7 +234,7 @@ def fit(
     *,
     model: str = "circular",
     init: Torus | None = None,
-    loss: str = "huber",
+    loss: str = "cauchy",
     loss_scale: float | None = None,
     solver: str = "levenberg-marquardt",
     backend: str = "optimistix",
@@ -257,7 +257,11 @@ def fit(
         model: ``"circular"`` (7 parameters) or ``"elliptical"`` (8: ``r1``
             radial, ``r2`` axial).
         init: a starting :class:`Torus`; ``None`` finds one automatically.
-        loss: ``"huber"`` (default), ``"cauchy"`` or ``"linear"``.
+        loss: ``"cauchy"`` (default), ``"huber"`` or ``"linear"``. Cauchy's
+            loss is redescending: it ignores gross outliers (returns from
+            behind, flying pixels, the rays past the end of a pipe-elbow
+            segment) where Huber's still pulls at them with a constant
+            force; both are 95% efficient for Gaussian noise.
         loss_scale: where the loss turns robust, in depth units; ``None``
             estimates it from the residuals (MAD).
         solver: ``"levenberg-marquardt"``, ``"dogleg"`` or ``"gauss-newton"``
@@ -331,7 +335,7 @@ def fit_points(
     *,
     model: str = "circular",
     init: Torus | None = None,
-    loss: str = "huber",
+    loss: str = "cauchy",
     loss_scale: float | None = None,
     solver: str = "levenberg-marquardt",
     backend: str = "optimistix",

@@ -216,7 +216,7 @@ def fit_core(
     *,
     kind: str = "depth",
     model: str = "circular",
-    loss: str = "huber",
+    loss: str = "cauchy",
     solver: str = "levenberg-marquardt",
     backend: str = "optimistix",
     max_steps: int = 100,
