@@ -58,11 +58,14 @@ def test_jacfwd_matches_central_differences(case):
     scale = min(CASES[case][3], CASES[case][4])
     for i, name in enumerate(FIELDS):
         # Steps well inside the region where the hit stays a smooth function.
-        h = 1e-2 * scale if name != "directions" else 1e-2 * scale / max(1.0, float(out[0]))
+        h = 3e-2 * scale if name != "directions" else 3e-2 * scale / max(1.0, float(out[0]))
         fd = _central_difference(fields, i, h)
         Ji = np.asarray(J[i]).reshape(fd.shape)
         err = np.abs(Ji - fd).max() / max(np.abs(fd).max(), 1e-300)
-        assert err < 1e-8, (name, err)
+        # The differences' own rounding floor: the normal moves 1/r times
+        # faster than the point, whose rounding is eps |P| (thin tori).
+        floor = np.finfo(np.float64).eps * np.abs(out).max() / (h * scale)
+        assert err < 1e-8 + floor, (name, err, floor)
 
 
 @pytest.mark.parametrize("case", ["circular", "elliptical", "far_origin"])

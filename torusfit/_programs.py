@@ -13,9 +13,10 @@ arguments' tree, shapes and dtypes, the backend, ``jax_enable_x64``, and the
 versions of jax, jaxlib, equinox, lineax, optimistix and of torusfit's own
 source (a hash of its files), so editing the code or upgrading a library
 never reuses a stale program. Only calls whose arguments are all concrete
-arrays on one device use the store; calls under a transformation (``jit``,
-``vmap``, ``grad``), or with sharded arrays, go straight to the jitted
-function, as does everything when the cache is off. Any failure to export,
+arrays, in a process with a single device, use the store; calls under a
+transformation (``jit``, ``vmap``, ``grad``), or where there are several
+devices, go straight to the jitted function, as does everything when the
+cache is off. Any failure to export,
 write or read an artefact falls back to the jitted function too (a broken
 file is replaced on the next call).
 """
@@ -136,7 +137,9 @@ class StoredProgram:
 
     def __call__(self, *args, **kwargs):
         directory = store_dir()
-        if directory is None:
+        # An exported program's results are committed to its one device,
+        # which would clash with arrays split over several (torusfit._sharding).
+        if directory is None or jax.device_count() != 1:
             return self._jit(*args, **kwargs)
         static = {k: kwargs.pop(k) for k in list(kwargs) if k in self._static}
         leaves, tree = jax.tree.flatten((args, kwargs))
