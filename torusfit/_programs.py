@@ -167,9 +167,14 @@ class StoredProgram:
             program = self._export(directory, key, tree, key_flags, impls, specs, static)
             if program is None:
                 return self._jit(*args, **kwargs, **static)
-        self._loaded[key] = program
         flat = [jax.random.key_data(x) if k else x for x, k in zip(leaves, key_flags)]
-        return jax.tree.unflatten(program.out_tree, program.call(*flat))
+        try:
+            out = program.call(*flat)
+        except (TypeError, ValueError):  # an artefact that does not fit these arguments after all
+            self._failed.add(key)
+            return self._jit(*args, **kwargs, **static)
+        self._loaded[key] = program
+        return jax.tree.unflatten(program.out_tree, out)
 
     def _path(self, directory: Path, key: str) -> Path:
         return directory / f"{self._name}-{key}.pkl"
