@@ -293,7 +293,7 @@ class Camera(eqx.Module):
         Returns:
             ``(origins, directions)``, each of shape ``V + (H, W, 3)``.
         """
-        return _rays(self, bool(unit))
+        return _rays_jit(self, bool(unit))
 
     def _rays(self, unit: bool):
         _, _, _, _, rot, t = self._fields(2)
@@ -351,4 +351,4 @@ class Camera(eqx.Module):
 
 # One compiled program per camera shape instead of a dozen eager operations
 # (each compiled on first use in a new process, and dispatched on every call).
-_rays = jax.jit(Camera._rays, static_argnums=1)
+_rays_jit = jax.jit(Camera._rays, static_argnums=1)

@@ -16,9 +16,8 @@ never reuses a stale program. Only calls whose arguments are all concrete
 arrays, in a process with a single device, use the store; calls under a
 transformation (``jit``, ``vmap``, ``grad``), or where there are several
 devices, go straight to the jitted function, as does everything when the
-cache is off. Any failure to export,
-write or read an artefact falls back to the jitted function too (a broken
-file is replaced on the next call).
+cache is off. Any failure to export, write or read an artefact falls back to
+the jitted function too (a broken file is replaced on the next call).
 """
 
 from __future__ import annotations
@@ -84,9 +83,9 @@ def _spec(x) -> jax.ShapeDtypeStruct:
         x = jax.random.key_data(x)
     if isinstance(x, jax.Array):
         return jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type)
-    a = np.asarray(x)
     if isinstance(x, (bool, int, float)):  # Python scalars are weakly typed in JAX
         return jax.ShapeDtypeStruct((), jnp.asarray(x).dtype, weak_type=True)
+    a = np.asarray(x)
     return jax.ShapeDtypeStruct(a.shape, a.dtype)
 
 
@@ -180,14 +179,12 @@ class StoredProgram:
         return directory / f"{self._name}-{key}.pkl"
 
     def _read(self, directory: Path, key: str) -> _Program | None:
-        path = self._path(directory, key)
+        """The stored program, or ``None`` if there is none or it is broken (then exported anew)."""
         try:
-            with open(path, "rb") as f:
+            with open(self._path(directory, key), "rb") as f:
                 stored = pickle.load(f)
             return _Program(jax.export.deserialize(bytearray(stored["exported"])), stored["template"])
-        except FileNotFoundError:
-            return None
-        except Exception:  # noqa: BLE001 - a broken or foreign file: export anew
+        except Exception:  # noqa: BLE001 - missing, truncated or foreign
             return None
 
     def _export(self, directory, key, tree, key_flags, impls, specs, static) -> _Program | None:
