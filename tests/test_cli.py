@@ -25,6 +25,10 @@ from torusfit import Torus
 from torusfit import cli
 from torusfit.io import load_fit, load_fit_record, load_scan, save_fit, save_scan
 
+# One worker runs the module, so its fixtures' subprocess fits run once and
+# share one compilation cache (pyproject's --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("cli")
+
 RESOLUTION = "80x60"
 
 

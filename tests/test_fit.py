@@ -1,5 +1,6 @@
 """torusfit.fit: recovery of known tori, uncertainty, backends, bad input."""
 
+import functools
 import math
 import warnings
 
@@ -12,6 +13,10 @@ import data_synth
 import torusfit
 from torusfit import Torus
 from torusfit._bench.fit import make_case
+
+# coarse= for fit_core: no coarse first pass, so both passes run in one loop
+# and the solve is traced and compiled once (the test's time is compiling).
+ONE_LOOP = 1 << 30
 
 
 def _errors(result, truth):
@@ -119,10 +124,13 @@ def test_jaxopt_backend_agrees_with_optimistix():
     t = t + 1e-3 * rng.normal(size=t.shape)
     start = Torus(truth.center + 0.01, truth.axis + jnp.array([0.02, 0, 0]), truth.R * 1.03,
                   truth.r1 * 0.97, truth.r1 * 0.97)
-    a = torusfit.fit(o, d, t, init=start, loss="linear")
+    valid = jnp.ones(t.shape, bool)
+    fit = functools.partial(torusfit.fit_core, (o, d, t), valid, start, jax.random.key(0), loss="linear",
+                            coarse=ONE_LOOP)
+    a = fit()
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="JAXopt is no longer maintained", category=DeprecationWarning)
-        b = torusfit.fit(o, d, t, init=start, loss="linear", backend="jaxopt")
+        b = fit(backend="jaxopt")
     assert bool(a.converged) and bool(b.converged), (a.message, b.message)
     for x, y in zip(jax.tree.leaves(a.torus), jax.tree.leaves(b.torus)):
         np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-8)
@@ -134,7 +142,7 @@ def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
     key = jax.random.key(0)
 
     def R_of(depth):
-        res = torusfit.fit_core((o, d, depth), valid, truth, key, loss="linear")
+        res = torusfit.fit_core((o, d, depth), valid, truth, key, loss="linear", coarse=ONE_LOOP)
         return res.torus.R
 
     g = jax.grad(R_of)(t)
@@ -256,13 +264,13 @@ def test_float32_solvers_reach_the_float64_optimum():
 
     valid = jnp.ones(z[ok].shape, bool)
     ref = torusfit.fit_core(tuple(jnp.asarray(x, jnp.float64) for x in data), valid, start(jnp.float64),
-                            jax.random.key(0))
+                            jax.random.key(0), coarse=ONE_LOOP)
     assert bool(ref.converged), ref.message
     a = np.asarray(torusfit._fit._params.report_vector(ref.torus, False))
     se = np.asarray(ref.stderr)
     for solver in ("levenberg-marquardt", "dogleg", "gauss-newton"):
         res = torusfit.fit_core(tuple(jnp.asarray(x) for x in data), valid, start(jnp.float32),
-                                jax.random.key(0), solver=solver)
+                                jax.random.key(0), solver=solver, coarse=ONE_LOOP)
         assert res.torus.R.dtype == jnp.float32
         assert bool(res.converged), (solver, res.message)
         t64 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), res.torus)

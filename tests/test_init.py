@@ -411,7 +411,8 @@ def test_degenerate_point_sets_are_flagged():
         torus, info = initial_guess(P, N)
         assert bool(info.degenerate) and float(info.score) >= 2
         assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(torus))
-    torus, info = initial_guess(np.full((10, 3), np.nan), np.full((10, 3), np.nan))
+    # (as many points as above: the compiled start is shared)
+    torus, info = initial_guess(np.full((2000, 3), np.nan), np.full((2000, 3), np.nan))
     assert bool(info.degenerate) and np.isfinite(float(torus.R))
 
 

@@ -58,8 +58,13 @@ SCRIPT = textwrap.dedent(
     scan = data_synth.synth("random", seed=3, resolution=(64, 48))
     ray_o, ray_d = scan.rays()
     warnings.simplefilter("ignore", torusfit.FitWarning)
-    f2 = torusfit.fit(ray_o, ray_d, scan.depth)
-    f1 = torusfit.fit(ray_o, ray_d, scan.depth, devices=one)
+    # From a given start: the automatic start does not split the rays, and
+    # compiling it twice would double this check's time.
+    tr = scan.truth
+    start = torusfit.Torus(np.asarray(tr.center) + 0.01, np.asarray(tr.axis) + [0.02, 0, 0],
+                           1.03 * float(tr.R), 0.97 * float(tr.r1), 0.97 * float(tr.r2))
+    f2 = torusfit.fit(ray_o, ray_d, scan.depth, init=start)
+    f1 = torusfit.fit(ray_o, ray_d, scan.depth, init=start, devices=one)
     v2 = np.concatenate([np.ravel(x) for x in jax.tree.leaves(f2.torus)])
     v1 = np.concatenate([np.ravel(x) for x in jax.tree.leaves(f1.torus)])
     size = float(f1.torus.R + f1.torus.r1)
