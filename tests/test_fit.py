@@ -32,6 +32,12 @@ def _errors(result, truth):
     )
 
 
+# Tests fitting 80x60 float32 scans padded to fit()'s 4096-ray program run on
+# one xdist worker, which compiles that program once (pyproject: loadgroup).
+SHARED_F32 = pytest.mark.xdist_group("float32-80x60")
+
+
+@SHARED_F32
 @pytest.mark.parametrize("seed, model", [(0, "circular"), (4, "elliptical")])
 def test_fit_recovers_a_random_scan_without_a_start(seed, model):
     scan = data_synth.synth("random", seed=seed)  # 80x60, Gaussian noise 1 mm
@@ -60,14 +66,16 @@ def test_fit_recovers_a_random_scan_without_a_start(seed, model):
     assert "R" in text and "std. error" in text
 
 
+@SHARED_F32
 def test_not_a_torus_is_not_a_confident_fit():
     # A plane in front of the camera: the fit must not claim success.
     cam = torusfit.Camera.look_at([0.0, 0.0, 2.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], width=80,
                                   height=60, hfov=math.radians(50.0))
-    o, d = (x.astype(jnp.float32) for x in cam.rays())  # shares the float32 compilation above
+    o, d = (x.astype(jnp.float32) for x in cam.rays())
     t = (0.0 - o[..., 2]) / d[..., 2]
     rng = np.random.default_rng(0)
     depth = (np.asarray(t) + 0.001 * rng.normal(size=t.shape)).astype(np.float32)
+    depth[:10] = np.nan  # 4000 returns: the 4096-ray program of the test above
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = torusfit.fit(o, d, depth)
@@ -215,22 +223,29 @@ def test_compiled_sizes_cover_the_rays_with_little_padding():
     assert len(set(sizes)) <= 16  # few distinct compilations up to 70k rays
 
 
+@SHARED_F32
 def test_coarse_first_pass_reaches_the_full_data_answer():
     # A first pass on a strided subset (coarse to fine) must not change the
     # answer: the second pass refits all measurements from there.
     scan = data_synth.synth("random", seed=0)  # Gaussian noise, ~2800 rays
     o, d = scan.rays()
     z = np.asarray(scan.depth, np.float32).reshape(-1)
-    ok = np.isfinite(z)
-    o = jnp.asarray(np.asarray(o, np.float32).reshape(-1, 3)[ok])
-    d = jnp.asarray(np.asarray(d, np.float32).reshape(-1, 3)[ok])
-    z = jnp.asarray(z[ok])
+    idx = np.flatnonzero(np.isfinite(z))
+    o, d = np.asarray(o, np.float32).reshape(-1, 3), np.asarray(d, np.float32).reshape(-1, 3)
     tr = scan.truth
     start = Torus(jnp.asarray(tr.center, jnp.float32) + 0.01 * float(tr.R), jnp.asarray(tr.axis, jnp.float32),
                   1.03 * float(tr.R), 0.97 * float(tr.r1), 0.97 * float(tr.r1))
-    valid = jnp.ones(z.shape, bool)
-    full = torusfit.fit_core((o, d, z), valid, start, jax.random.key(0))
-    coarse = torusfit.fit_core((o, d, z), valid, start, jax.random.key(0), coarse=512)
+    start = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), start)
+    # The full-data fit as fit() runs it (padded to 4096 rays and masked: the
+    # program of the tests above); the coarse-first one on the valid rays
+    # alone (padding would thin its strided subset).
+    from torusfit._fit._api import _run_core
+
+    full = _run_core((o, d, z), np.isfinite(z), start, jax.random.key(0), None, None, kind="depth",
+                     model="circular", loss="cauchy", solver="levenberg-marquardt", backend="optimistix",
+                     max_steps=100)
+    coarse = torusfit.fit_core((jnp.asarray(o[idx]), jnp.asarray(d[idx]), jnp.asarray(z[idx])),
+                               jnp.ones(idx.size, bool), start, jax.random.key(0), None, coarse=512)
     assert bool(full.converged) and bool(coarse.converged), (full.message, coarse.message)
     a = np.asarray(torusfit._fit._params.report_vector(full.torus, False))
     b = np.asarray(torusfit._fit._params.report_vector(coarse.torus, False))

@@ -94,3 +94,15 @@ def test_option_errors_reach_the_caller(cache_dir):
     with pytest.raises(ValueError, match="n must be"):
         prog(jnp.ones(3), n=-1)
     np.testing.assert_array_equal(prog(jnp.ones(3), n=2), 2 * np.ones(3))
+
+
+def test_a_default_left_out_or_spelled_out_is_one_program(cache_dir):
+    def scaled(x, *, power=2):
+        return x**power
+
+    prog = StoredProgram(scaled, "scaled", ("power",))
+    x = jnp.linspace(0.0, 1.0, 8)
+    np.testing.assert_array_equal(prog(x), prog(x, power=2))
+    assert len(list((cache_dir / "torusfit-programs").glob("scaled-*.pkl"))) == 1
+    np.testing.assert_array_equal(prog(x, power=3), x**3)
+    assert len(list((cache_dir / "torusfit-programs").glob("scaled-*.pkl"))) == 2

@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import importlib.metadata
+import inspect
 import json
 import os
 import pickle
@@ -112,7 +113,10 @@ class _Program:
     """One deserialised (or freshly exported) program, ready to call."""
 
     def __init__(self, exported: jax.export.Exported, template):
-        self.call = jax.jit(exported.call)
+        # With the one device's sharding spelt out, arguments committed to it
+        # (results of other programs) and uncommitted ones (fresh arrays)
+        # lower alike: one compilation, not one per mix of the two.
+        self.call = jax.jit(exported.call, in_shardings=jax.sharding.SingleDeviceSharding(jax.devices()[0]))
         self.out_tree = jax.tree.structure(template)
 
 
@@ -127,6 +131,11 @@ class StoredProgram:
         self._name = name
         self._static = tuple(static_argnames)
         self._jit = jax.jit(fun, static_argnames=self._static)
+        # The static options' defaults, so that a call that leaves one out
+        # and a call that spells it out share one program (and jit's cache).
+        params = inspect.signature(fun).parameters
+        self._defaults = {k: params[k].default for k in self._static
+                          if k in params and params[k].default is not inspect.Parameter.empty}
         self._loaded: dict[str, _Program] = {}
         self._failed: set[str] = set()
         functools.update_wrapper(self, fun)
@@ -135,12 +144,13 @@ class StoredProgram:
         return getattr(self._jit, attr)
 
     def __call__(self, *args, **kwargs):
+        static = dict(self._defaults)
+        static.update((k, kwargs.pop(k)) for k in list(kwargs) if k in self._static)
         directory = store_dir()
         # An exported program's results are committed to its one device,
         # which would clash with arrays split over several (torusfit._sharding).
         if directory is None or jax.device_count() != 1:
-            return self._jit(*args, **kwargs)
-        static = {k: kwargs.pop(k) for k in list(kwargs) if k in self._static}
+            return self._jit(*args, **kwargs, **static)
         leaves, tree = jax.tree.flatten((args, kwargs))
         if not all(_usable(x) for x in leaves):
             return self._jit(*args, **kwargs, **static)
