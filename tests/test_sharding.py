@@ -15,6 +15,10 @@ import textwrap
 
 import pytest
 
+# One worker runs the module, so the two-device script runs once
+# (pyproject's --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("two-devices")
+
 SCRIPT = textwrap.dedent(
     """
     import json, warnings
