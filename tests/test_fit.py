@@ -294,3 +294,22 @@ def test_float32_solvers_reach_the_float64_optimum():
         ax, bx = np.asarray(ref.torus.axis, np.float64), np.asarray(res.torus.axis, np.float64)
         angle = math.atan2(np.linalg.norm(np.cross(ax, bx)), float(ax @ bx))
         assert angle < 0.05 * float(np.min(se[3:5])), (solver, angle)
+
+
+def test_arc_coverage_and_bearing():
+    # The short-arc test behind the extra starts of fit(): sectors of the
+    # ring holding points, and the unit bearing of the arc's middle.
+    from torusfit._fit._api import ARC_SECTORS, _arc
+
+    torus = Torus(np.array([1.0, 2.0, 3.0]), np.array([0.0, 0.0, 1.0]), 2.0, 0.5, 0.5)
+    rng = np.random.default_rng(0)
+
+    def ring(lo, hi, n=2000):
+        phi = rng.uniform(lo, hi, n)
+        return np.c_[1 + 2 * np.cos(phi), 2 + 2 * np.sin(phi), 3 + 0.3 * rng.normal(size=n)]
+
+    coverage, u = _arc(torus, ring(0.0, math.pi / 2))
+    assert abs(coverage - 0.25) <= 2 / ARC_SECTORS, coverage
+    np.testing.assert_allclose(u, [math.sqrt(0.5), math.sqrt(0.5), 0.0], atol=0.02)
+    coverage, u = _arc(torus, ring(-math.pi, math.pi))
+    assert coverage == 1.0 and np.linalg.norm(u) < 0.1

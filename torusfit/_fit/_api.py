@@ -6,6 +6,7 @@ call the jittable :func:`torusfit._fit._solve.fit_core`.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 import warnings
@@ -23,7 +24,7 @@ from ._normals import normals_at_pixels, normals_from_depth, normals_from_points
 from ._planes import plane_pixels
 from ._residuals import LOSSES
 from ._result import FLAG_DEGENERATE_START, FLAG_MISMATCH, FitResult
-from ._solve import BACKENDS, MIN_VALID, SOLVERS, fit_core
+from ._solve import BACKENDS, MIN_VALID, REJECT, SOLVERS, fit_core
 
 MODELS = ("circular", "elliptical")
 
@@ -180,6 +181,77 @@ def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResu
     return eqx.tree_at(lambda r: r.inliers, result, jnp.asarray(inliers))
 
 
+# Below this fraction of the ring seen (36 sectors of 10 degrees around the
+# fitted axis holding inliers: a pipe-elbow segment, a partial view), the fit
+# is repeated from two more starts (see _other_basins).
+ARC_RETRY = 0.5
+ARC_SECTORS = 36
+# The other starts' major radii, as multiples of the first fit's: the data's
+# arc is kept, so the centre moves along the arc's mid-radius.
+ARC_RADII = (0.8, 1.25)
+
+
+def _arc(torus: Torus, points):
+    """The fraction of ``ARC_SECTORS`` sectors around the axis that hold a
+    point, and the unit radial direction (perpendicular to the axis) towards
+    the points' mean bearing (zeros where their mean resultant length is
+    below 0.1: they surround the axis)."""
+    A = np.asarray(torus.axis, np.float64)
+    rel = np.asarray(points, np.float64) - np.asarray(torus.center, np.float64)
+    rel = rel - np.outer(rel @ A, A)
+    rad = np.linalg.norm(rel, axis=-1)
+    rel = rel[rad > 0] / rad[rad > 0, None]
+    if rel.shape[0] == 0:
+        return 1.0, np.zeros(3)
+    e1 = np.cross(A, [1.0, 0, 0] if abs(A[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(A, e1)
+    sector = np.floor((np.arctan2(rel @ e2, rel @ e1) + np.pi) / (2 * np.pi) * ARC_SECTORS).astype(int)
+    coverage = np.unique(np.clip(sector, 0, ARC_SECTORS - 1)).size / ARC_SECTORS
+    mean = rel.mean(0)
+    norm = np.linalg.norm(mean)
+    return coverage, (mean / norm if norm > 0.1 else np.zeros(3))
+
+
+def _robust_cost(result: FitResult, scale: float, n_valid: int) -> float:
+    """A truncated-quadratic (MSAC) cost of a fit at a common noise
+    ``scale``: its inliers' squared residuals in units of ``scale``, and
+    ``REJECT**2`` for each other valid measurement (from the fit's own rms and
+    inlier count, so without evaluating the residuals again)."""
+    n_in = int(np.sum(np.asarray(result.inliers)))
+    return n_in * (float(result.rms) / scale) ** 2 + (n_valid - n_in) * REJECT**2
+
+
+def _other_basins(result: FitResult, points, run) -> FitResult:
+    """On a short arc of the ring the robust cost has several minima along
+    the ring's curvature (``R`` against the centre's distance from the arc).
+    Where the inliers cover less than ``ARC_RETRY`` of the ring, refit from
+    the arc-preserving starts with ``R`` scaled by ``ARC_RADII`` and keep the
+    converged fit of least :func:`_robust_cost` (at the smallest of their
+    noise scales). ``run(start)`` fits from a start; ``points`` are the
+    measurements' 3-D points (flat, NaN where invalid)."""
+    torus = result.torus
+    inl = np.asarray(result.inliers).reshape(-1)
+    if not bool(np.all(np.isfinite(np.asarray(torus.center)))) or inl.sum() < MIN_VALID:
+        return result
+    coverage, u = _arc(torus, points[inl])
+    if coverage >= ARC_RETRY or not np.any(u):
+        return result
+    C, R = np.asarray(torus.center, np.float64), float(torus.R)
+    spine = C + R * u
+    dtype = np.asarray(torus.R).dtype
+    candidates = [result]
+    for f in ARC_RADII:
+        start = Torus(spine - f * R * u, torus.axis, f * R, torus.r1, torus.r2)
+        candidates.append(run(jax.tree.map(lambda x: jnp.asarray(x, dtype), start)))
+    candidates = [c for c in candidates if c is result or bool(c.converged)]
+    scale = min(float(c.scale) for c in candidates)
+    if not (np.isfinite(scale) and scale > 0):
+        return result
+    n_valid = int(np.sum(np.all(np.isfinite(points), -1)))
+    return min(candidates, key=lambda c: _robust_cost(c, scale, n_valid))
+
+
 # A fit whose residual scale exceeds this many times the depth noise seen
 # between neighbouring inlier pixels does not explain the data.
 MISMATCH_RATIO = 3.0
@@ -256,7 +328,10 @@ def fit(
             sensor gave no return.
         model: ``"circular"`` (7 parameters) or ``"elliptical"`` (8: ``r1``
             radial, ``r2`` axial).
-        init: a starting :class:`Torus`; ``None`` finds one automatically.
+        init: a starting :class:`Torus`; ``None`` finds one automatically
+            (and, where the fit's inliers cover less than half of the ring,
+            refits from two more starts along the ring's curvature and keeps
+            the best: :data:`ARC_RETRY`).
         loss: ``"cauchy"`` (default), ``"huber"`` or ``"linear"``. Cauchy's
             loss is redescending: it ignores gross outliers (returns from
             behind, flying pixels, the rays past the end of a pipe-elbow
@@ -322,10 +397,13 @@ def fit(
     start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
-    result = _run_core(
-        flat, valid.reshape(-1), start, k_fit, loss_scale, devices,
+    run = functools.partial(
+        _run_core, flat, valid.reshape(-1), key=k_fit, loss_scale=loss_scale, devices=devices,
         kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
+    result = run(start)
+    if init is None:  # an automatic start: on a short arc, two more
+        result = _other_basins(result, np.where(valid[..., None], points, np.nan).reshape(-1, 3), run)
     return _finish(result, degenerate, start_time, depth.shape, depth if depth.ndim >= 2 else None)
 
 
