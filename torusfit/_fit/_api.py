@@ -186,6 +186,10 @@ def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResu
 # is repeated from two more starts (see _other_basins).
 ARC_RETRY = 0.5
 ARC_SECTORS = 36
+# ... unless the first fit pins R down to better than this (its standard
+# error over R): on a large scan of an arc the extra fits cost their time and
+# changed nothing.
+ARC_RETRY_STDERR = 2e-3
 # The other starts' major radii, as multiples of the first fit's: the data's
 # arc is kept, so the centre moves along the arc's mid-radius.
 ARC_RADII = (0.8, 1.25)
@@ -225,7 +229,8 @@ def _robust_cost(result: FitResult, scale: float, n_valid: int) -> float:
 def _other_basins(result: FitResult, points, run) -> FitResult:
     """On a short arc of the ring the robust cost has several minima along
     the ring's curvature (``R`` against the centre's distance from the arc).
-    Where the inliers cover less than ``ARC_RETRY`` of the ring, refit from
+    Where the inliers cover less than ``ARC_RETRY`` of the ring and the
+    standard error of ``R`` exceeds ``ARC_RETRY_STDERR`` of it, refit from
     the arc-preserving starts with ``R`` scaled by ``ARC_RADII`` and keep the
     converged fit of least :func:`_robust_cost` (at the smallest of their
     noise scales). ``run(start)`` fits from a start; ``points`` are the
@@ -233,6 +238,8 @@ def _other_basins(result: FitResult, points, run) -> FitResult:
     torus = result.torus
     inl = np.asarray(result.inliers).reshape(-1)
     if not bool(np.all(np.isfinite(np.asarray(torus.center)))) or inl.sum() < MIN_VALID:
+        return result
+    if not float(result.stderr[5]) > ARC_RETRY_STDERR * float(torus.R):  # R (NaN: retry neither)
         return result
     coverage, u = _arc(torus, points[inl])
     if coverage >= ARC_RETRY or not np.any(u):
@@ -329,9 +336,10 @@ def fit(
         model: ``"circular"`` (7 parameters) or ``"elliptical"`` (8: ``r1``
             radial, ``r2`` axial).
         init: a starting :class:`Torus`; ``None`` finds one automatically
-            (and, where the fit's inliers cover less than half of the ring,
-            refits from two more starts along the ring's curvature and keeps
-            the best: :data:`ARC_RETRY`).
+            (and, where the fit's inliers cover less than half of the ring
+            and leave ``R`` uncertain by more than 0.2%, refits from two more
+            starts along the ring's curvature and keeps the best:
+            :data:`ARC_RETRY`).
         loss: ``"cauchy"`` (default), ``"huber"`` or ``"linear"``. Cauchy's
             loss is redescending: it ignores gross outliers (returns from
             behind, flying pixels, the rays past the end of a pipe-elbow
