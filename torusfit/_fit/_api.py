@@ -226,7 +226,7 @@ def _robust_cost(result: FitResult, scale: float, n_valid: int) -> float:
     return n_in * (float(result.rms) / scale) ** 2 + (n_valid - n_in) * REJECT**2
 
 
-def _other_basins(result: FitResult, points, run) -> FitResult:
+def _other_basins(result: FitResult, points, valid, run) -> FitResult:
     """On a short arc of the ring the robust cost has several minima along
     the ring's curvature (``R`` against the centre's distance from the arc).
     Where the inliers cover less than ``ARC_RETRY`` of the ring and the
@@ -234,12 +234,13 @@ def _other_basins(result: FitResult, points, run) -> FitResult:
     the arc-preserving starts with ``R`` scaled by ``ARC_RADII`` and keep the
     converged fit of least :func:`_robust_cost` (at the smallest of their
     noise scales). ``run(start)`` fits from a start; ``points`` are the
-    measurements' 3-D points (flat, NaN where invalid)."""
+    measurements' 3-D points and ``valid`` which of them were fitted (flat)."""
     torus = result.torus
     inl = np.asarray(result.inliers).reshape(-1)
     if not bool(np.all(np.isfinite(np.asarray(torus.center)))) or inl.sum() < MIN_VALID:
         return result
-    if not float(result.stderr[5]) > ARC_RETRY_STDERR * float(torus.R):  # R (NaN: retry neither)
+    se_R = float(result.stderr[result.names.index("R")])
+    if not se_R > ARC_RETRY_STDERR * float(torus.R):  # (a NaN error: no retry either)
         return result
     coverage, u = _arc(torus, points[inl])
     if coverage >= ARC_RETRY or not np.any(u):
@@ -255,7 +256,7 @@ def _other_basins(result: FitResult, points, run) -> FitResult:
     scale = min(float(c.scale) for c in candidates)
     if not (np.isfinite(scale) and scale > 0):
         return result
-    n_valid = int(np.sum(np.all(np.isfinite(points), -1)))
+    n_valid = int(np.sum(valid))
     return min(candidates, key=lambda c: _robust_cost(c, scale, n_valid))
 
 
@@ -411,7 +412,7 @@ def fit(
     )
     result = run(start)
     if init is None:  # an automatic start: on a short arc, two more
-        result = _other_basins(result, np.where(valid[..., None], points, np.nan).reshape(-1, 3), run)
+        result = _other_basins(result, points.reshape(-1, 3), valid.reshape(-1), run)
     return _finish(result, degenerate, start_time, depth.shape, depth if depth.ndim >= 2 else None)
 
 
