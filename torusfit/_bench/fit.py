@@ -830,35 +830,54 @@ print("@@R", float(r.torus.R), time.perf_counter() - t0, flush=True)
 """
 
 
-def _child_seconds(path: str, env: dict) -> tuple[float, float]:
+def _child_seconds(path: str, env: dict) -> dict:
+    """A new Python process that loads the scan at ``path`` and fits it:
+    seconds from its start to the result line it prints (``result``), to
+    its exit (``exit``: interpreter teardown, which the user does not wait
+    for), and its own clock from its first line to the result (``child``)."""
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", _CHILD.format(path=path)], env=env,
-                         capture_output=True, text=True, timeout=900)
-    wall = time.perf_counter() - t0
-    m = re.search(r"@@R (\S+) (\S+)", out.stdout)
-    if out.returncode != 0 or not m:
-        raise RuntimeError(f"the child fit failed: {out.stderr[-2000:]}")
-    return wall, float(m.group(2))
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD.format(path=path)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    result, m = math.nan, None
+    for line in proc.stdout:
+        m = re.search(r"@@R (\S+) (\S+)", line)
+        if m:
+            result = time.perf_counter() - t0
+            break
+    try:
+        _, err = proc.communicate(timeout=900)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    if proc.returncode != 0 or not m:
+        raise RuntimeError(f"the child fit failed: {err[-2000:]}")
+    return dict(result=result, exit=time.perf_counter() - t0, child=float(m.group(2)))
+
+
+# New processes timed with a filled cache (the median is reported: the
+# machine is shared and one start can be a second slower than the next).
+CACHED_STARTS = 3
 
 
 def first_result_seconds(scan) -> dict:
     """Seconds from starting a new Python process to its first ``fit_scan``
-    result: without a compilation cache (parent's view, and the child's own
-    from its first line), and in a second process that finds the programs
-    the first one traced and compiled in JAX's persistent cache (as the
-    command line keeps it, with torusfit's exported programs beside it:
-    :mod:`torusfit._programs`; an empty cache directory first)."""
+    result (:func:`_child_seconds`): without a compilation cache, and in new
+    processes that find the programs the first one traced and compiled in
+    JAX's persistent cache (as the command line keeps it, with torusfit's
+    exported programs beside it: :mod:`torusfit._programs`; an empty cache
+    directory first, filled by one process, then ``CACHED_STARTS`` timed)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "big.npz")
         torusfit.io.save_scan(path, scan)
         env = {k: v for k, v in os.environ.items() if "COMPILATION_CACHE" not in k}
-        wall, child = _child_seconds(path, env)
+        cold = _child_seconds(path, env)
         cached = dict(env, JAX_COMPILATION_CACHE_DIR=os.path.join(tmp, "cache"),
                       JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                       JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
         _child_seconds(path, cached)  # fills the cache
-        warm_wall, _ = _child_seconds(path, cached)
-    return dict(wall=wall, child=child, cached=warm_wall)
+        warm = [_child_seconds(path, cached) for _ in range(CACHED_STARTS)]
+    return dict(cold=cold, cached={k: float(np.median([w[k] for w in warm])) for k in warm[0]},
+                cached_all=[w["result"] for w in warm])
 
 
 def run_big(peers: bool, repeats: int, log):
@@ -896,14 +915,18 @@ def run_big(peers: bool, repeats: int, log):
         _row([what, n_valid, f"{med:.3f}", f"{min(ts):.3f}", _fmt(ee["center"]),
               _fmt(ee["axis"]), _fmt(ee["R"]), _fmt(ee["r1"]), "yes" if good else "no",
               f"{med / tf:.2f}x" if what != rows[0][0] else "1x"])
+    cold, cached = first["cold"], first["cached"]
     print(f"\n- new process to the first result (python start, imports, load, compile, fit; no "
-          f"compilation cache): **{first['wall']:.1f} s** (the child's own clock: {first['child']:.1f} s); "
-          f"converged {bool(res.converged)}", flush=True)
-    print(f"- a second new process, with the programs the first traced and compiled in JAX's "
-          f"persistent compilation cache (as `torusfit fit` keeps it): **{first['cached']:.1f} s**",
+          f"compilation cache): **{cold['result']:.1f} s** (the child's own clock: {cold['child']:.1f} s; "
+          f"to its exit {cold['exit']:.1f} s); converged {bool(res.converged)}", flush=True)
+    each = ", ".join(f"{x:.2f}" for x in first["cached_all"])
+    print(f"- new processes with the programs the first traced and compiled in JAX's persistent "
+          f"compilation cache (as `torusfit fit` keeps it), median of {CACHED_STARTS}: "
+          f"**{cached['result']:.2f} s** to the result ({each}; the child's own clock "
+          f"{cached['child']:.2f} s; to its exit, after the interpreter's teardown, {cached['exit']:.2f} s)",
           flush=True)
     scipy = {what: float(np.median(ts)) for what, ts, _, _ in rows[1:]}
-    return dict(warm=tf, scipy=scipy, first=first["wall"], cached=first["cached"])
+    return dict(warm=tf, scipy=scipy, first=cold["result"], cached=cached["result"])
 
 
 def _describe_failure(f) -> str:
