@@ -826,32 +826,24 @@ import torusfit
 warnings.simplefilter("ignore")
 scan = torusfit.io.load_scan({path!r})
 r = torusfit.fit_scan(scan)
-print("@@R", float(r.torus.R), time.perf_counter() - t0, flush=True)
+print("@@R", float(r.torus.R), time.perf_counter() - t0, time.time(), flush=True)
 """
 
 
 def _child_seconds(path: str, env: dict) -> dict:
     """A new Python process that loads the scan at ``path`` and fits it:
-    seconds from its start to the result line it prints (``result``), to
-    its exit (``exit``: interpreter teardown, which the user does not wait
-    for), and its own clock from its first line to the result (``child``)."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD.format(path=path)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    result, m = math.nan, None
-    for line in proc.stdout:
-        m = re.search(r"@@R (\S+) (\S+)", line)
-        if m:
-            result = time.perf_counter() - t0
-            break
-    try:
-        _, err = proc.communicate(timeout=900)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        raise
-    if proc.returncode != 0 or not m:
-        raise RuntimeError(f"the child fit failed: {err[-2000:]}")
-    return dict(result=result, exit=time.perf_counter() - t0, child=float(m.group(2)))
+    seconds from its start to the result line it prints (``result``, from
+    the wall-clock time it prints there), to its exit (``exit``: after the
+    interpreter's teardown, which the user does not wait for), and its own
+    clock from its first line to the result (``child``)."""
+    t0, wall0 = time.perf_counter(), time.time()
+    out = subprocess.run([sys.executable, "-c", _CHILD.format(path=path)], env=env,
+                         capture_output=True, text=True, timeout=900)
+    exit_s = time.perf_counter() - t0
+    m = re.search(r"@@R (\S+) (\S+) (\S+)", out.stdout)
+    if out.returncode != 0 or not m:
+        raise RuntimeError(f"the child fit failed: {out.stderr[-2000:]}")
+    return dict(result=float(m.group(3)) - wall0, exit=exit_s, child=float(m.group(2)))
 
 
 # New processes timed with a filled cache (the median is reported: the
