@@ -112,11 +112,12 @@ def _export(fun, specs) -> jax.export.Exported:
 class _Program:
     """One deserialised (or freshly exported) program, ready to call."""
 
-    def __init__(self, exported: jax.export.Exported, template):
+    def __init__(self, exported: jax.export.Exported, template, compiler_options=None):
         # With the one device's sharding spelt out, arguments committed to it
         # (results of other programs) and uncommitted ones (fresh arrays)
         # lower alike: one compilation, not one per mix of the two.
-        self.call = jax.jit(exported.call, in_shardings=jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+        self.call = jax.jit(exported.call, in_shardings=jax.sharding.SingleDeviceSharding(jax.devices()[0]),
+                            compiler_options=compiler_options)
         self.out_tree = jax.tree.structure(template)
 
 
@@ -126,11 +127,12 @@ class StoredProgram:
     attributes (``lower``, ``trace``, ...) and transformations behave as the
     jitted function's."""
 
-    def __init__(self, fun, name: str, static_argnames: tuple[str, ...] = ()):
+    def __init__(self, fun, name: str, static_argnames: tuple[str, ...] = (), compiler_options=None):
         self._fun = fun
         self._name = name
         self._static = tuple(static_argnames)
-        self._jit = jax.jit(fun, static_argnames=self._static)
+        self._options = compiler_options
+        self._jit = jax.jit(fun, static_argnames=self._static, compiler_options=compiler_options)
         # The static options' defaults, so that a call that leaves one out
         # and a call that spells it out share one program (and jit's cache).
         params = inspect.signature(fun).parameters
@@ -193,7 +195,7 @@ class StoredProgram:
         try:
             with open(self._path(directory, key), "rb") as f:
                 stored = pickle.load(f)
-            return _Program(jax.export.deserialize(bytearray(stored["exported"])), stored["template"])
+            return _Program(jax.export.deserialize(bytearray(stored["exported"])), stored["template"], self._options)
         except Exception:  # noqa: BLE001 - missing, truncated or foreign
             return None
 
@@ -230,9 +232,20 @@ class StoredProgram:
         except (OSError, ImportError, pickle.PicklingError) as err:
             warnings.warn(f"torusfit: could not keep program {self._name} in {directory}: {err}",
                           RuntimeWarning, stacklevel=3)
-        return _Program(exported, template)
+        return _Program(exported, template, self._options)
 
 
-def stored_jit(name: str, static_argnames: tuple[str, ...] = ()):
-    """Decorator: :class:`StoredProgram` (``jax.jit`` with the disk store)."""
-    return lambda fun: StoredProgram(fun, name, static_argnames)
+def stored_jit(name: str, static_argnames: tuple[str, ...] = (), compiler_options: dict | None = None):
+    """Decorator: :class:`StoredProgram` (``jax.jit`` with the disk store;
+    ``compiler_options``: XLA options for this program alone, as
+    ``jax.jit``'s)."""
+    return lambda fun: StoredProgram(fun, name, static_argnames, compiler_options)
+
+
+# XLA's CPU fusion emitters (its MLIR code generator) make faster loops for
+# the intersector, but programs made of many small reductions and 3x3
+# solves (the automatic start, the normals) compile 1.3-1.5x faster with the
+# older emitter and run as fast (measured on 160x120 and 640x480 scans: the
+# start's compilation 14-18 s -> 10-13 s, the normals' 2.3-3.6 s -> 1.9-2.1 s).
+# The option is part of the program's compilation-cache key.
+FEW_LOOPS = {"xla_cpu_use_fusion_emitters": False}

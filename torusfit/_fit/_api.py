@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._sharding import padded_size, ray_mesh, shard_rays
-from .._programs import stored_jit
+from .._programs import FEW_LOOPS, stored_jit
 from .._torus import Torus
 from ._init import initial_guess
 from ._normals import normals_at_pixels, normals_from_depth, normals_from_points
@@ -150,7 +150,7 @@ def _pixel_sample(valid: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
     return np.concatenate([idx, rng.choice(idx, size - idx.size)])
 
 
-_normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orient"))(normals_at_pixels)
+_normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orient"), FEW_LOOPS)(normals_at_pixels)
 
 
 def _bucket(n: int) -> int:

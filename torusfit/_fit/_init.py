@@ -65,7 +65,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
 from .._distance import signed_distance
-from .._programs import stored_jit
+from .._programs import FEW_LOOPS, stored_jit
 from .._torus import Torus
 from ._normals import normals_at_pixels
 
@@ -239,14 +239,17 @@ def _spine_hypotheses(X, N, w, offsets, n_steps):
         inplane = jnp.sqrt(jnp.maximum(D[0] * D[0] + D[1] * D[1] + D[2] * D[2] - z * z, 0))
         return jnp.sqrt((inplane - rad[:, None]) ** 2 + z * z)
 
-    a, q, rad = circle(Sp, ww)
-    for _ in range(n_steps):
+    def reweight(_, carry):
+        a, q, rad = carry
         dp, dm = dist(Sp, a, q, rad), dist(Sm, a, q, rad)
         take_m = dm < dp
         res = jnp.minimum(dp, dm)
         S = [jnp.where(take_m, cm, cp) for cm, cp in zip(Sm, Sp)]
         sigma = jnp.maximum(1.4826 * _weighted_median(res, ww), 1e-6)
-        a, q, rad = circle(S, ww * _cauchy(res, sigma[:, None]))
+        return circle(S, ww * _cauchy(res, sigma[:, None]))
+
+    # A loop rather than unrolled steps: the start compiles ~2 s faster.
+    a, q, _ = jax.lax.fori_loop(0, n_steps, reweight, circle(Sp, ww))
     return a, q
 
 
@@ -616,7 +619,7 @@ def _core(
     return out, info
 
 
-@stored_jit("initial_guess", static_argnames=_STATIC + ("n_points",))
+@stored_jit("initial_guess", static_argnames=_STATIC + ("n_points",), compiler_options=FEW_LOOPS)
 def _from_points(points, normals, valid, key, *, n_points, **static):
     P = points.reshape(-1, 3)
     Nrm = normals.reshape(-1, 3)
@@ -630,7 +633,7 @@ def _from_points(points, normals, valid, key, *, n_points, **static):
     return _core(P[idx], Nrm[idx], V[idx], n_valid, k_core, **static)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC + ("n_points", "radius"))
+@functools.partial(jax.jit, static_argnames=_STATIC + ("n_points", "radius"), compiler_options=FEW_LOOPS)
 def _from_depth(origins, directions, depth, key, *, n_points, radius, **static):
     H, W = depth.shape
     has = (jnp.isfinite(depth) & (depth > 0)).reshape(-1)

@@ -37,6 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
+from .._programs import FEW_LOOPS
+
 __all__ = ["normals_at_pixels", "normals_from_depth", "normals_from_points"]
 
 _ORIENT = ("sensor", "convex")
@@ -277,7 +279,7 @@ def _image_windows(points, has, radius):
     return d, ok
 
 
-@functools.partial(jax.jit, static_argnames=("radius", "n_irls", "orient"))
+@functools.partial(jax.jit, static_argnames=("radius", "n_irls", "orient"), compiler_options=FEW_LOOPS)
 def normals_from_depth(
     origins: Float[ArrayLike, "*V H W 3"],
     directions: Float[ArrayLike, "*V H W 3"],
