@@ -18,6 +18,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from torusfit import Torus
+from torusfit._programs import FEW_LOOPS
 from torusfit._fit._init import initial_guess, initial_guess_from_depth
 from torusfit._fit._normals import normals_at_pixels, normals_from_depth, normals_from_points
 
@@ -138,8 +139,9 @@ def close_enough(err):
     return err["axis_deg"] < 5 and err["center"] < 0.1 and max(err["R"], err["r1"], err["r2"]) < 0.2
 
 
+# Compiled as torusfit compiles its own start (FEW_LOOPS: 1.3-1.5x faster).
 _start = {
-    m: jax.jit(lambda o, d, t, k, m=m: initial_guess_from_depth(o, d, t, key=k, model=m))
+    m: jax.jit(lambda o, d, t, k, m=m: initial_guess_from_depth(o, d, t, key=k, model=m), compiler_options=FEW_LOOPS)
     for m in ("circular", "elliptical")
 }
 
@@ -331,7 +333,7 @@ def rotation(q):
     )
 
 
-_start64 = jax.jit(lambda o, d, t: initial_guess_from_depth(o, d, t, key=jax.random.key(0)))
+_start64 = jax.jit(lambda o, d, t: initial_guess_from_depth(o, d, t, key=jax.random.key(0)), compiler_options=FEW_LOOPS)
 
 
 @settings(max_examples=4, deadline=None)

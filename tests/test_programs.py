@@ -106,3 +106,25 @@ def test_a_default_left_out_or_spelled_out_is_one_program(cache_dir):
     assert len(list((cache_dir / "torusfit-programs").glob("scaled-*.pkl"))) == 1
     np.testing.assert_array_equal(prog(x, power=3), x**3)
     assert len(list((cache_dir / "torusfit-programs").glob("scaled-*.pkl"))) == 2
+
+
+def test_programs_with_compiler_options_also_run_inside_jit_and_vmap(cache_dir):
+    """JAX takes compiler options only on the outermost jit: a program that
+    has them (the automatic start) must still work when traced by the caller's
+    jit, vmap or grad, with the same results."""
+    from torusfit._programs import FEW_LOOPS, tuned_jit
+
+    prog = StoredProgram(_model, "tuned", ("power",), compiler_options=FEW_LOOPS)
+    direct, _ = prog(*_args(), power=2)
+    ref, _ = jax.jit(_model, static_argnames="power")(*_args(), power=2)
+    np.testing.assert_allclose(direct["y"], ref["y"], rtol=1e-6)
+    inside, _ = jax.jit(lambda *a: prog(*a, power=2))(*_args())
+    np.testing.assert_allclose(inside["y"], ref["y"], rtol=1e-6)
+    torus, x, key = _args()
+    batched, _ = jax.vmap(lambda x: prog(torus, x, key, power=2))(jnp.stack([x, 2 * x]))
+    np.testing.assert_allclose(batched["y"][0], ref["y"], rtol=1e-6)
+
+    square = tuned_jit(lambda x: jnp.sum(x**2), FEW_LOOPS)
+    assert float(square(jnp.arange(3.0))) == 5.0
+    np.testing.assert_allclose(jax.grad(square)(jnp.arange(3.0)), [0.0, 2.0, 4.0])
+    assert float(jax.jit(square)(jnp.arange(3.0))) == 5.0

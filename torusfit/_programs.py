@@ -132,7 +132,7 @@ class StoredProgram:
         self._name = name
         self._static = tuple(static_argnames)
         self._options = compiler_options
-        self._jit = jax.jit(fun, static_argnames=self._static, compiler_options=compiler_options)
+        self._jit = tuned_jit(fun, compiler_options, static_argnames=self._static)
         # The static options' defaults, so that a call that leaves one out
         # and a call that spells it out share one program (and jit's cache).
         params = inspect.signature(fun).parameters
@@ -235,6 +235,33 @@ class StoredProgram:
         return _Program(exported, template, self._options)
 
 
+class TunedJit:
+    """``jax.jit(fun, compiler_options=...)`` where it is called on concrete
+    arrays, and plain ``jax.jit(fun)`` where it is traced (inside another
+    ``jit``, ``vmap``, ``grad``): JAX accepts compiler options only on the
+    outermost ``jit``, and there the caller's options apply."""
+
+    def __init__(self, fun, compiler_options: dict | None, **jit_kwargs):
+        self._plain = jax.jit(fun, **jit_kwargs)
+        self._tuned = jax.jit(fun, compiler_options=compiler_options, **jit_kwargs) if compiler_options else self._plain
+        functools.update_wrapper(self, fun)
+
+    def __call__(self, *args, **kwargs):
+        traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
+        return (self._plain if traced else self._tuned)(*args, **kwargs)
+
+    def __getattr__(self, attr):
+        return getattr(self._tuned, attr)
+
+
+def tuned_jit(fun=None, compiler_options: dict | None = None, **jit_kwargs):
+    """:class:`TunedJit`; usable as a decorator factory
+    (``@tuned_jit(compiler_options=..., static_argnames=...)``)."""
+    if fun is None:
+        return lambda f: TunedJit(f, compiler_options, **jit_kwargs)
+    return TunedJit(fun, compiler_options, **jit_kwargs)
+
+
 def stored_jit(name: str, static_argnames: tuple[str, ...] = (), compiler_options: dict | None = None):
     """Decorator: :class:`StoredProgram` (``jax.jit`` with the disk store;
     ``compiler_options``: XLA options for this program alone, as
@@ -247,5 +274,6 @@ def stored_jit(name: str, static_argnames: tuple[str, ...] = (), compiler_option
 # solves (the automatic start, the normals) compile 1.3-1.5x faster with the
 # older emitter and run as fast (measured on 160x120 and 640x480 scans: the
 # start's compilation 14-18 s -> 10-13 s, the normals' 2.3-3.6 s -> 1.9-2.1 s).
-# The option is part of the program's compilation-cache key.
+# The option is part of the program's compilation-cache key. Traced inside
+# another jit, these programs compile with that jit's options.
 FEW_LOOPS = {"xla_cpu_use_fusion_emitters": False}

@@ -57,7 +57,6 @@ than the rest of the start.
 
 from __future__ import annotations
 
-import functools
 
 import equinox as eqx
 import jax
@@ -65,7 +64,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
 from .._distance import signed_distance
-from .._programs import FEW_LOOPS, stored_jit
+from .._programs import FEW_LOOPS, stored_jit, tuned_jit
 from .._torus import Torus
 from ._normals import normals_at_pixels
 
@@ -633,7 +632,7 @@ def _from_points(points, normals, valid, key, *, n_points, **static):
     return _core(P[idx], Nrm[idx], V[idx], n_valid, k_core, **static)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC + ("n_points", "radius"), compiler_options=FEW_LOOPS)
+@tuned_jit(compiler_options=FEW_LOOPS, static_argnames=_STATIC + ("n_points", "radius"))
 def _from_depth(origins, directions, depth, key, *, n_points, radius, **static):
     H, W = depth.shape
     has = (jnp.isfinite(depth) & (depth > 0)).reshape(-1)

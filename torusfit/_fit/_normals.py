@@ -30,14 +30,13 @@ outside ``jit``.
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from .._programs import FEW_LOOPS
+from .._programs import FEW_LOOPS, tuned_jit
 
 __all__ = ["normals_at_pixels", "normals_from_depth", "normals_from_points"]
 
@@ -279,7 +278,7 @@ def _image_windows(points, has, radius):
     return d, ok
 
 
-@functools.partial(jax.jit, static_argnames=("radius", "n_irls", "orient"), compiler_options=FEW_LOOPS)
+@tuned_jit(compiler_options=FEW_LOOPS, static_argnames=("radius", "n_irls", "orient"))
 def normals_from_depth(
     origins: Float[ArrayLike, "*V H W 3"],
     directions: Float[ArrayLike, "*V H W 3"],
