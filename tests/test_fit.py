@@ -313,3 +313,31 @@ def test_arc_coverage_and_bearing():
     np.testing.assert_allclose(u, [math.sqrt(0.5), math.sqrt(0.5), 0.0], atol=0.02)
     coverage, u = _arc(torus, ring(-math.pi, math.pi))
     assert coverage == 1.0 and np.linalg.norm(u) < 0.1
+
+
+def test_dense_jacobian_has_the_residuals_derivatives():
+    # The solver's residuals carry their Jacobian in u as a matrix; tangents
+    # of the arguments (the data, under jax.grad of a fit) and reverse mode
+    # must still give the plain function's derivatives.
+    from torusfit._fit._solve import _dense_jacobian
+
+    def f(u, args):
+        x, mask, s = args
+        return jnp.where(mask, jnp.sin(u[0] * x) + u[1] * x**2 * s, 0.0)
+
+    x = jnp.linspace(0.1, 1.0, 7)
+    args = (x, x > 0.3, jnp.asarray(1.5))
+    u = jnp.array([0.7, -0.2])
+    dense = lambda u, x, s: _dense_jacobian(f, u, (x, args[1], s))  # noqa: E731
+    plain = lambda u, x, s: f(u, (x, args[1], s))  # noqa: E731
+    tangents = (jnp.array([0.3, 1.0]), jnp.cos(x), jnp.asarray(0.5))
+    for fun_t in (jax.jvp(dense, (u, x, args[2]), tangents), jax.jvp(plain, (u, x, args[2]), tangents)):
+        np.testing.assert_allclose(fun_t[0], f(u, args), rtol=1e-12)
+    np.testing.assert_allclose(jax.jvp(dense, (u, x, args[2]), tangents)[1],
+                               jax.jvp(plain, (u, x, args[2]), tangents)[1], rtol=1e-12)
+    loss = lambda fun: lambda u, x, s: jnp.sum(fun(u, x, s) ** 2)  # noqa: E731
+    for a, b in zip(jax.grad(loss(dense), argnums=(0, 1, 2))(u, x, args[2]),
+                    jax.grad(loss(plain), argnums=(0, 1, 2))(u, x, args[2])):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
+    # Only u has a tangent (the solver's case).
+    np.testing.assert_allclose(jax.jacfwd(dense)(u, x, args[2]), jax.jacfwd(plain)(u, x, args[2]), rtol=1e-12)

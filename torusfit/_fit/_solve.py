@@ -23,7 +23,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
+from jax.custom_derivatives import SymbolicZero
 
 from .._programs import stored_jit
 from .._torus import Torus
@@ -156,6 +158,50 @@ def _residual_fn(kind: str):
     return depth_residuals if kind == "depth" else point_residuals
 
 
+def _scaled_residuals(u, args, *, resid, elliptical, loss):
+    """The residuals optimistix sees (see :func:`_solve`) at the scaled step ``u``."""
+    data, mask, delta, theta0, S, axis0, extent = args
+    dtype = data[-1].dtype
+    torus = _params.from_theta((theta0 + S * u).astype(dtype), axis0, elliptical)
+    return (robust(resid(torus, *data, mask), loss, delta) / extent).astype(u.dtype)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _dense_jacobian(f, u, args):
+    """``f(u, args)``, whose linearisation in ``u`` is a dense ``(N, P)``
+    matrix formed once, by ``jacfwd``, beside the value.
+
+    optimistix applies the linearisation of the residuals several times a
+    step (the damped system's materialisation, the trust region's predicted
+    reduction, the gradient by its transpose): with ``jax.linearize``'s
+    function each of those is another pass through the intersector's
+    derivative code (and another copy of it to compile); with the matrix
+    they are products with ``J``. Tangents of ``args`` (the data, under
+    ``jax.grad`` of a fit) take the ordinary forward-mode route."""
+    return f(u, args)
+
+
+def _dense_jacobian_jvp(f, primals, tangents):
+    u, args = primals
+    du, dargs = tangents
+    J, r = jax.jacfwd(lambda v: (f(v, args),) * 2, has_aux=True)(u)
+    out = jnp.zeros_like(r) if isinstance(du, SymbolicZero) else J @ du
+    zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
+    if not all(map(zero, jax.tree.leaves(dargs, is_leaf=zero))):
+        dargs = jax.tree.map(lambda t, x: _zero_tangent(x) if zero(t) else t, dargs, args, is_leaf=zero)
+        out = out + jax.jvp(lambda a: f(u, a), (args,), (dargs,))[1]
+    return r, out
+
+
+_dense_jacobian.defjvp(_dense_jacobian_jvp, symbolic_zeros=True)
+
+
+def _zero_tangent(x):
+    if jnp.issubdtype(jnp.result_type(x), jnp.inexact):
+        return jnp.zeros_like(x)
+    return np.zeros(jnp.shape(x), jax.dtypes.float0)
+
+
 def _solve(theta0, axis0, data, mask, delta, extent, *, kind, elliptical, loss, solver, backend, max_steps):
     """One robust least-squares solve; returns ``(theta, status, steps)``.
 
@@ -176,12 +222,12 @@ def _solve(theta0, axis0, data, mask, delta, extent, *, kind, elliptical, loss, 
     S = jnp.ones_like(theta0).at[:3].set(size).astype(wide)
     theta0 = theta0.astype(wide)
 
-    def fn(u, args):
-        data, mask, delta = args
-        torus = _params.from_theta((theta0 + S * u).astype(dtype), axis0, elliptical)
-        return (robust(resid(torus, *data, mask), loss, delta) / extent).astype(u.dtype)
+    scaled = functools.partial(_scaled_residuals, resid=resid, elliptical=elliptical, loss=loss)
 
-    args = (data, mask, delta)
+    def fn(u, args):
+        return _dense_jacobian(scaled, u, args)
+
+    args = (data, mask, delta, theta0, S, axis0, extent)
     u0 = jnp.zeros_like(theta0)
     if backend == "jaxopt":
         from ._jaxopt import least_squares
