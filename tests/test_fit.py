@@ -190,7 +190,11 @@ def test_covariance_covers_the_truth():
     noise = jnp.asarray(np.random.default_rng(7).normal(size=(draws,) + t.shape)) * sigma
     valid = jnp.ones(t.shape, bool)
     key = jax.random.key(0)
-    fit = jax.jit(jax.vmap(lambda dt: torusfit.fit_core((o, d, t + dt), valid, truth, key)))
+    # vmap over batches of 8 draws (lax.map's batch_size): a vmapped solve
+    # runs until its slowest lane ends (131 steps against a median of 25
+    # here), so one batch of all 200 took 3.7x longer.
+    fit = jax.jit(lambda z: jax.lax.map(lambda dt: torusfit.fit_core((o, d, t + dt), valid, truth, key), z,
+                                        batch_size=8))
     res = fit(noise)
     converged = np.asarray(res.converged)
     assert converged.mean() >= 0.98, np.asarray(res.status)
