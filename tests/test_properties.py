@@ -66,6 +66,14 @@ class Geom:
         r = lambda x: np.asarray(x, dtype).astype(np.float64)  # noqa: E731
         return Geom(r(self.center), r(self.axis), r(self.R), r(self.r1), r(self.r2))
 
+    def scaled(self, s) -> "Geom":
+        """Every length times ``s``; the axis bit-for-bit the same (``__init__``
+        would normalise it again, which can move it by an ulp)."""
+        out = Geom(self.center, self.axis, self.R, self.r1, self.r2)
+        out.axis = self.axis.copy()
+        out.center, out.R, out.r1, out.r2 = s * self.center, s * self.R, s * self.r1, s * self.r2
+        return out
+
     def torus(self, dtype) -> torusfit.Torus:
         c = lambda x: np.asarray(x, dtype)  # noqa: E731
         return torusfit.Torus(c(self.center), c(self.axis), c(self.R), c(self.r1), c(self.r2))
@@ -334,7 +342,7 @@ def test_scale_covariance_is_exact_for_powers_of_two(dtype, torus, seed, k):
     s = 2.0**k
     g = torus.rounded(dtype)
     o, d = rays(g, seed, dtype)
-    gs = Geom(s * g.center, g.axis, s * g.R, s * g.r1, s * g.r2)
+    gs = g.scaled(s)
     h = run(g, o, d, dtype)
     # Directions scaled too: t unchanged, points scale, normals unchanged.
     hs = run(gs, o * dtype(s), d * dtype(s), dtype)
