@@ -66,11 +66,11 @@ class Geom:
         r = lambda x: np.asarray(x, dtype).astype(np.float64)  # noqa: E731
         return Geom(r(self.center), r(self.axis), r(self.R), r(self.r1), r(self.r2))
 
-    def scaled(self, s) -> "Geom":
-        """Every length times ``s``; the axis bit-for-bit the same (``__init__``
-        would normalise it again, which can move it by an ulp)."""
+    def exact(self, s=1.0, flip=False) -> "Geom":
+        """Every length times ``s`` and (``flip``) the axis negated, bit-for-bit:
+        ``__init__`` would normalise the axis again, which can move it by an ulp."""
         out = Geom(self.center, self.axis, self.R, self.r1, self.r2)
-        out.axis = self.axis.copy()
+        out.axis = -self.axis if flip else self.axis.copy()
         out.center, out.R, out.r1, out.r2 = s * self.center, s * self.R, s * self.r1, s * self.r2
         return out
 
@@ -342,7 +342,7 @@ def test_scale_covariance_is_exact_for_powers_of_two(dtype, torus, seed, k):
     s = 2.0**k
     g = torus.rounded(dtype)
     o, d = rays(g, seed, dtype)
-    gs = g.scaled(s)
+    gs = g.exact(s)
     h = run(g, o, d, dtype)
     # Directions scaled too: t unchanged, points scale, normals unchanged.
     hs = run(gs, o * dtype(s), d * dtype(s), dtype)
@@ -485,7 +485,7 @@ def test_no_hit_outside_the_bounding_cylinder_or_slab(dtype, torus, seed, which)
 def test_axis_and_its_negation_give_identical_results(dtype, torus, seed):
     g = torus.rounded(dtype)
     o, d = rays(g, seed, dtype)
-    flipped = Geom(g.center, -g.axis, g.R, g.r1, g.r2)
+    flipped = g.exact(flip=True)
     h, hf = run(g, o, d, dtype), run(flipped, o, d, dtype)
     # y -> -y only flips signs, which is exact: bit-for-bit equal.
     for field in ("t", "hit", "point", "normal"):
