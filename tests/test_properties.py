@@ -421,10 +421,18 @@ def test_hits_satisfy_t_min_lt_t_le_t_max_and_are_the_first_in_range(dtype, toru
 @given(torus=tori(), seed=seeds)
 def test_t_max_is_inclusive(dtype, torus, seed):
     # t_max set to the free hit's own t keeps that hit (t <= t_max is inclusive).
+    # On a near-grazing ray t itself is only determined to SURFACE eps L /
+    # (|d| cos) (the accuracy bar: a normal offset of the point moves t by
+    # 1/cos), and the program with t_max arrays rounds differently from the
+    # free one: such rays get that much room (found by hypothesis: cos 0.026,
+    # t differing by 5e-6 relative between the two programs).
     g = torus.rounded(dtype)
     o, d = rays(g, seed, dtype)
     free = run(g, o, d, dtype)
-    t_max = np.where(free.hit, free.t, np.inf).astype(dtype)
+    cos = cos_incidence(g, free.p64, d.astype(np.float64))
+    L = g.size + norm(d) * free.t0
+    room = np.where(cos >= 0.1, 0.0, SURFACE * eps(dtype) * L / (norm(d) * np.maximum(cos, 1e-12)))
+    t_max = np.where(free.hit, free.t + room, np.inf).astype(dtype)
     h = run(g, o, d, dtype, t_min=np.zeros(N_RAYS, dtype), t_max=t_max)
     lost = free.hit & ~h.hit
     assert not lost.any(), f"rays {np.flatnonzero(lost)} with t_max = their t {free.t[lost]} miss"
