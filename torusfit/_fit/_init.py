@@ -57,7 +57,6 @@ than the rest of the start.
 
 from __future__ import annotations
 
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
