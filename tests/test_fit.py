@@ -220,7 +220,8 @@ def test_compiled_sizes_cover_the_rays_with_little_padding():
     from torusfit._fit._api import _bucket
 
     sizes = [_bucket(n) for n in range(1, 70_000, 37)]
-    assert all(b >= max(n, 4096) for n, b in zip(range(1, 70_000, 37), sizes))
+    assert all(b >= max(n, 1024) for n, b in zip(range(1, 70_000, 37), sizes))
+    assert all(b >= 4096 for n, b in zip(range(1, 70_000, 37), sizes) if n > 1024)
     assert sizes == sorted(sizes)  # a larger scan never gets a smaller program
     waste = [(b - n) / b for n, b in zip(range(1, 70_000, 37), sizes) if n > 8192]
     assert max(waste) <= 0.2
@@ -345,3 +346,71 @@ def test_dense_jacobian_has_the_residuals_derivatives():
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
     # Only u has a tangent (the solver's case).
     np.testing.assert_allclose(jax.jacfwd(dense)(u, x, args[2]), jax.jacfwd(plain)(u, x, args[2]), rtol=1e-12)
+
+
+def _fake_result(torus, rms, stderr, n_in=400):
+    """A FitResult with chosen fit statistics (for the short-arc selection)."""
+    from torusfit._fit._result import FitResult
+
+    p = len(stderr)
+    return FitResult(
+        torus=torus, covariance=jnp.diag(jnp.asarray(stderr) ** 2), stderr=jnp.asarray(stderr),
+        converged=jnp.asarray(True), status=jnp.asarray(0), flags=jnp.asarray(0), iterations=jnp.asarray(10),
+        rms=jnp.asarray(rms), scale=jnp.asarray(rms), inliers=jnp.arange(500) < n_in,
+        seconds=jnp.asarray(jnp.nan), model="circular" if p == 7 else "elliptical",
+    )
+
+
+@pytest.mark.parametrize("other_R, other_rms, ambiguous", [
+    (2.2, 1.0, True),  # far away (20 standard errors in R), equal cost: ambiguous
+    (2.2, 1.2, False),  # far away, but a cost 176 higher (chi-square 99% at 7: 18.5)
+    (2.002, 1.0, False),  # as good, but within the standard errors: the same minimum
+])
+def test_short_arc_refits_flag_another_minimum_that_fits_as_well(other_R, other_rms, ambiguous):
+    # On a short arc fit() refits from more starts and keeps the least
+    # robust cost; a rival as good but far away makes the kept fit ambiguous
+    # (not converged, with the reason in the message).
+    from torusfit._fit import _api
+
+    ring = Torus(np.zeros(3), np.array([0.0, 0.0, 1.0]), 2.0, 0.5, 0.5)
+    phi = np.linspace(0, math.pi / 2, 500)  # a quarter of the ring
+    points = np.c_[2 * np.cos(phi), 2 * np.sin(phi), np.zeros(500)] + np.array([0.0, 0.0, 0.5])
+    se = np.full(7, 1e-2)
+    first = _fake_result(ring, 1.01, se)
+    other = _fake_result(Torus(np.zeros(3), np.array([0.0, 0.0, 1.0]), other_R, 0.5, 0.5), other_rms, se)
+    starts = []
+
+    def run(start):
+        starts.append(start)
+        return other
+
+    out = _api._other_basins(first, points, np.ones(500, bool), run)
+    assert len(starts) == len(_api.ARC_RADII)
+    winner = other if other_rms < 1.01 else first  # the least robust cost
+    assert float(out.torus.R) == float(winner.torus.R)
+    assert bool(out.converged) is not ambiguous
+    assert ("ambiguous" in out.message) is ambiguous
+
+
+def test_the_start_sees_each_pixel_of_a_small_scan_once(monkeypatch):
+    # A scan with fewer returns than the start's fixed pixel sample pads the
+    # sample with repeats; they must not reach the start (a few hundred
+    # normals seen a dozen times each made it fail on small, far elbows).
+    from torusfit._fit import _api
+
+    class Seen(Exception):
+        pass
+
+    def capture(points, normals, nvalid, **kwargs):
+        pts = np.asarray(points)[np.asarray(nvalid)]
+        assert pts.shape[0] > 0
+        assert np.unique(pts, axis=0).shape[0] == pts.shape[0], "repeated pixels reached the start"
+        raise Seen
+
+    monkeypatch.setattr(_api, "initial_guess", capture)
+    scan = data_synth.synth("random", seed=0)
+    depth = np.asarray(scan.depth, np.float32)
+    assert np.isfinite(depth).sum() < _api.N_NORMALS  # the sample has repeats
+    o, d = scan.rays()
+    with pytest.raises(Seen):
+        torusfit.fit(o, d, depth)

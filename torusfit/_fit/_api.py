@@ -23,7 +23,7 @@ from ._init import initial_guess
 from ._normals import normals_at_pixels, normals_from_depth, normals_from_points
 from ._planes import plane_pixels
 from ._residuals import LOSSES
-from ._result import FLAG_DEGENERATE_START, FLAG_MISMATCH, FitResult
+from ._result import FLAG_AMBIGUOUS, FLAG_DEGENERATE_START, FLAG_MISMATCH, FitResult
 from ._solve import BACKENDS, MIN_VALID, REJECT, SOLVERS, fit_core
 
 MODELS = ("circular", "elliptical")
@@ -155,11 +155,15 @@ _normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orien
 
 def _bucket(n: int) -> int:
     """The padded number of measurements the core is compiled for, so that
-    scans of similar sizes share one compilation: at least 4096, and above
-    8192 a multiple of a quarter of the power of two below (20480 for 19200
-    rays), so padding wastes at most a quarter of the work rather than half."""
+    scans of similar sizes share one compilation: 1024 for the smallest
+    scans (a small, far torus: a solver step on them then costs a fifth of
+    one at 4096), else at least 4096, and above 8192 a multiple of a quarter
+    of the power of two below (20480 for 19200 rays), so padding wastes at
+    most a quarter of the work rather than half."""
+    if n <= 1024:
+        return 1024
     if n <= 8192:
-        return max(4096, 1 << max(n - 1, 0).bit_length())
+        return max(4096, 1 << (n - 1).bit_length())
     step = 1 << (n.bit_length() - 3)
     return -(-n // step) * step
 
@@ -183,7 +187,7 @@ def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResu
 
 # Below this fraction of the ring seen (36 sectors of 10 degrees around the
 # fitted axis holding inliers: a pipe-elbow segment, a partial view), the fit
-# is repeated from two more starts (see _other_basins).
+# is repeated from more starts (see _other_basins).
 ARC_RETRY = 0.5
 ARC_SECTORS = 36
 # ... unless the first fit pins R down to better than this (its standard
@@ -191,8 +195,16 @@ ARC_SECTORS = 36
 # changed nothing.
 ARC_RETRY_STDERR = 2e-3
 # The other starts' major radii, as multiples of the first fit's: the data's
-# arc is kept, so the centre moves along the arc's mid-radius.
-ARC_RADII = (0.8, 1.25)
+# arc is kept, so the centre moves along the arc's mid-radius. (1.0 refits
+# from the first fit itself, with its noise scale and inliers: on small
+# scans of short arcs that alone lowered the cost.)
+ARC_RADII = (0.8, 1.0, 1.25)
+# Two fits whose robust costs differ by less than the 99% point of
+# chi-square with as many degrees of freedom as parameters both explain the
+# data (a likelihood-ratio test at 1%); if they are more than AMBIGUOUS_SIGMAS
+# of the best fit's standard errors apart, the best fit is flagged ambiguous.
+AMBIGUOUS_CHI2 = {7: 18.48, 8: 20.09}
+AMBIGUOUS_SIGMAS = 3.0
 
 
 def _arc(torus: Torus, points):
@@ -226,15 +238,35 @@ def _robust_cost(result: FitResult, scale: float, n_valid: int) -> float:
     return n_in * (float(result.rms) / scale) ** 2 + (n_valid - n_in) * REJECT**2
 
 
+def _stderr_distance(a: FitResult, b: FitResult) -> float:
+    """The largest difference between the parameters of ``b`` and ``a`` in
+    ``a``'s standard errors: the centre's components, ``R``, ``r1`` (``r2``)
+    and the angle between the axes over the two axis angles' combined error."""
+    se = np.asarray(a.stderr, np.float64)
+    ta, tb = a.torus, b.torus
+    Aa, Ab = (np.asarray(t.axis, np.float64) / np.linalg.norm(np.asarray(t.axis, np.float64)) for t in (ta, tb))
+    angle = math.acos(min(abs(float(Aa @ Ab)), 1.0))
+    radii = ("R", "r1", "r2") if a.model == "elliptical" else ("R", "r1")
+    diffs = [*((np.asarray(tb.center, np.float64) - np.asarray(ta.center, np.float64)) / se[:3]),
+             angle / math.hypot(se[3], se[4]),
+             *((float(getattr(tb, k)) - float(getattr(ta, k))) / se[5 + i] for i, k in enumerate(radii))]
+    return float(np.max(np.abs(diffs)))
+
+
 def _other_basins(result: FitResult, points, valid, run) -> FitResult:
     """On a short arc of the ring the robust cost has several minima along
     the ring's curvature (``R`` against the centre's distance from the arc).
     Where the inliers cover less than ``ARC_RETRY`` of the ring and the
     standard error of ``R`` exceeds ``ARC_RETRY_STDERR`` of it, refit from
     the arc-preserving starts with ``R`` scaled by ``ARC_RADII`` and keep the
-    converged fit of least :func:`_robust_cost` (at the smallest of their
-    noise scales). ``run(start)`` fits from a start; ``points`` are the
-    measurements' 3-D points and ``valid`` which of them were fitted (flat)."""
+    fit of least :func:`_robust_cost` (at the smallest of their noise
+    scales) among the first and the converged ones. If another of them
+    explains the data about as well (:data:`AMBIGUOUS_CHI2`) but lies far
+    from it (:data:`AMBIGUOUS_SIGMAS`), the kept fit is flagged
+    ``FLAG_AMBIGUOUS`` and does not count as converged: its standard errors
+    describe one minimum, not the data's ambiguity. ``run(start)`` fits from
+    a start; ``points`` are the measurements' 3-D points and ``valid`` which
+    of them were fitted (flat)."""
     torus = result.torus
     inl = np.asarray(result.inliers).reshape(-1)
     if not bool(np.all(np.isfinite(np.asarray(torus.center)))) or inl.sum() < MIN_VALID:
@@ -257,7 +289,13 @@ def _other_basins(result: FitResult, points, valid, run) -> FitResult:
     if not (np.isfinite(scale) and scale > 0):
         return result
     n_valid = int(np.sum(valid))
-    return min(candidates, key=lambda c: _robust_cost(c, scale, n_valid))
+    costs = [_robust_cost(c, scale, n_valid) for c in candidates]
+    i = int(np.argmin(costs))
+    best, limit = candidates[i], costs[i] + AMBIGUOUS_CHI2[len(result.names)]
+    if any(k <= limit and _stderr_distance(best, c) > AMBIGUOUS_SIGMAS for c, k in zip(candidates, costs)):
+        best = eqx.tree_at(lambda r: (r.flags, r.converged), best,
+                           (jnp.asarray(np.asarray(best.flags) | FLAG_AMBIGUOUS), jnp.asarray(False)))
+    return best
 
 
 # A fit whose residual scale exceeds this many times the depth noise seen
@@ -338,8 +376,10 @@ def fit(
             radial, ``r2`` axial).
         init: a starting :class:`Torus`; ``None`` finds one automatically
             (and, where the fit's inliers cover less than half of the ring
-            and leave ``R`` uncertain by more than 0.2%, refits from two more
-            starts along the ring's curvature and keeps the best:
+            and leave ``R`` uncertain by more than 0.2%, refits from three
+            more starts along the ring's curvature and keeps the best; if
+            another of them fits about as well but far from it, the result
+            is flagged ambiguous and ``converged`` is False:
             :data:`ARC_RETRY`).
         loss: ``"cauchy"`` (default), ``"huber"`` or ``"linear"``. Cauchy's
             loss is redescending: it ignores gross outliers (returns from
@@ -391,6 +431,12 @@ def fit(
         rows, cols = np.divmod(sample, depth.shape[1])
         _, normals, nvalid = _normals_at_pixels(o, d, depth_nan, rows, cols)
         sampled = points.reshape(-1, 3)[sample]
+        # Each pixel once: the repeats that pad a sample of a small scan to
+        # its fixed size are left out (they made the start see a few
+        # hundred normals a dozen times each, and fail on small scans).
+        repeat = np.arange(sample.size) >= np.count_nonzero(valid)
+        nvalid = np.where(repeat, False, nvalid)
+        sampled[repeat] = np.nan
     else:
         sample = np.arange(valid.size)
         if depth.ndim > 2:
@@ -411,7 +457,7 @@ def fit(
         kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
     result = run(start)
-    if init is None:  # an automatic start: on a short arc, two more
+    if init is None:  # an automatic start: on a short arc, three more
         result = _other_basins(result, points.reshape(-1, 3), valid.reshape(-1), run)
     return _finish(result, degenerate, start_time, depth.shape, depth if depth.ndim >= 2 else None)
 

@@ -16,6 +16,7 @@ FLAG_ILL_CONDITIONED = 4
 FLAG_FEW_INLIERS = 8
 FLAG_NOT_FINITE = 16
 FLAG_MISMATCH = 32
+FLAG_AMBIGUOUS = 64
 _FLAG_MESSAGES = {
     FLAG_TOO_FEW: "fewer than 50 valid measurements",
     FLAG_DEGENERATE_START: "the data does not look like a torus (the automatic start is degenerate)",
@@ -25,6 +26,10 @@ _FLAG_MESSAGES = {
     FLAG_MISMATCH: (
         "the residuals are several times the depth noise between neighbouring pixels: "
         "the fitted torus does not explain the data (a wrong start?)"
+    ),
+    FLAG_AMBIGUOUS: (
+        "another minimum far from this one fits the data about as well (a short arc of the ring): "
+        "the parameters are ambiguous and the standard errors understate their uncertainty"
     ),
 }
 
