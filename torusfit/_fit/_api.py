@@ -247,10 +247,11 @@ def _stderr_distance(a: FitResult, b: FitResult) -> float:
     Aa, Ab = (np.asarray(t.axis, np.float64) / np.linalg.norm(np.asarray(t.axis, np.float64)) for t in (ta, tb))
     angle = math.acos(min(abs(float(Aa @ Ab)), 1.0))
     radii = ("R", "r1", "r2") if a.model == "elliptical" else ("R", "r1")
-    diffs = [*((np.asarray(tb.center, np.float64) - np.asarray(ta.center, np.float64)) / se[:3]),
-             angle / math.hypot(se[3], se[4]),
-             *((float(getattr(tb, k)) - float(getattr(ta, k))) / se[5 + i] for i, k in enumerate(radii))]
-    return float(np.max(np.abs(diffs)))
+    diffs = np.array([*(np.asarray(tb.center, np.float64) - np.asarray(ta.center, np.float64)), angle,
+                      *(float(getattr(tb, k)) - float(getattr(ta, k)) for k in radii)])
+    scales = np.array([*se[:3], math.hypot(se[3], se[4]), *se[5:]])
+    with np.errstate(divide="ignore", invalid="ignore"):  # a zero error: inf; NaN: never ambiguous
+        return float(np.max(np.abs(diffs / scales)))
 
 
 def _other_basins(result: FitResult, points, valid, run) -> FitResult:
