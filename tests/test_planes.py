@@ -25,9 +25,10 @@ def _mask(scan, **kwargs):
     o, d = (jnp.asarray(x, jnp.float32) for x in scan.rays())
     depth = np.asarray(scan.depth, np.float32)
     valid = np.isfinite(depth)
-    sample = _pixel_sample(valid, min(N_NORMALS, valid.size))
+    sample, first = _pixel_sample(valid, min(N_NORMALS, valid.size))
     rows, cols = np.divmod(sample, depth.shape[1])
     _, N, has_n = _normals_at_pixels(o, d, jnp.asarray(depth), rows, cols)
+    has_n = np.asarray(has_n) & first
     P = np.asarray(o) + np.where(valid, depth, 0)[..., None] * np.asarray(d)
     ranges = np.where(valid, depth * np.linalg.norm(np.asarray(d), axis=-1), 0)
     mask, planes = plane_pixels(P, valid, sample, np.asarray(N), np.asarray(has_n), ranges=ranges,

@@ -140,14 +140,16 @@ def _set_planes_aside(points, valid, sample, normals, has_normal, ranges=None, i
 N_NORMALS = 8192
 
 
-def _pixel_sample(valid: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
-    """``size`` flat indices of ``valid`` pixels: distinct while there are
-    that many, else all of them and random repeats."""
+def _pixel_sample(valid: np.ndarray, size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``size`` flat indices of ``valid`` pixels, and which entries are a
+    pixel's first: distinct while there are that many, else all of them and
+    random repeats that pad the sample to its fixed size (a fixed size is one
+    compiled program; the repeats are to be left out of what the sample feeds)."""
     idx = np.flatnonzero(valid)
     rng = np.random.default_rng(seed)
     if idx.size >= size:
-        return np.sort(rng.choice(idx, size, replace=False))
-    return np.concatenate([idx, rng.choice(idx, size - idx.size)])
+        return np.sort(rng.choice(idx, size, replace=False)), np.ones(size, bool)
+    return np.concatenate([idx, rng.choice(idx, size - idx.size)]), np.arange(size) < idx.size
 
 
 _normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orient"), FEW_LOOPS)(normals_at_pixels)
@@ -428,16 +430,14 @@ def fit(
     points = np.where(valid[..., None], o + np.where(valid, depth, 0)[..., None] * d, np.nan).astype(depth.dtype)
     depth_nan = np.where(valid, depth, np.nan).astype(depth.dtype)
     if depth.ndim == 2:
-        sample = _pixel_sample(valid, min(N_NORMALS, valid.size))
+        sample, first = _pixel_sample(valid, min(N_NORMALS, valid.size))
         rows, cols = np.divmod(sample, depth.shape[1])
         _, normals, nvalid = _normals_at_pixels(o, d, depth_nan, rows, cols)
-        sampled = points.reshape(-1, 3)[sample]
-        # Each pixel once: the repeats that pad a sample of a small scan to
-        # its fixed size are left out (they made the start see a few
-        # hundred normals a dozen times each, and fail on small scans).
-        repeat = np.arange(sample.size) >= np.count_nonzero(valid)
-        nvalid = np.where(repeat, False, nvalid)
-        sampled[repeat] = np.nan
+        # Each pixel once: the repeats padding a small scan's sample are left
+        # out (a few hundred normals seen a dozen times each made the start
+        # fail on small scans).
+        nvalid = np.asarray(nvalid) & first
+        sampled = np.where(first[:, None], points.reshape(-1, 3)[sample], np.nan)
     else:
         sample = np.arange(valid.size)
         if depth.ndim > 2:
