@@ -26,6 +26,7 @@ import numpy as np
 CATEGORIES = (
     "camera",
     "near_tangent",
+    "along_tube",
     "far_origin",
     "thin",
     "inside_tube",
@@ -205,6 +206,27 @@ def _near_tangent(rng, n):
     return T.case(o, d)
 
 
+def _along_tube(rng, n):
+    """Rays that run along a parallel circle of the tube, just inside or outside
+    its wall (mostly inside): tangent to the surface along the circle's
+    direction, so that the roots cluster. Grazing the top or bottom ridge from
+    inside, the implicit function is quartic-flat over a long stretch of the
+    ray, and its first root lies far from both ends of the monotone piece that
+    holds it."""
+    T = _Tori(rng, n, ratio=(0.01, 0.95))
+    theta = np.where(rng.random(n) < 0.5, np.where(rng.random(n) < 0.5, 0.5, -0.5) * np.pi,
+                     rng.uniform(0, 2 * np.pi, n))
+    phi = rng.uniform(0, 2 * np.pi, n)
+    P, nrm = T.surface(theta, phi)
+    side = np.where(rng.random(n) < 0.8, -1.0, 1.0)
+    delta = _loguniform(rng, 1e-7, 1e-2, n) * T.size
+    tilt = rng.normal(size=(n, 3)) * _loguniform(rng, 1e-7, 1e-1, n)[:, None]
+    d = _unit(T.ephi(phi) + tilt)
+    through = P + (side * delta)[:, None] * nrm
+    D = rng.uniform(0.5, 5.0, n) * T.size
+    return T.case(through - D[:, None] * d, d)
+
+
 def _far_origin(rng, n):
     T = _Tori(rng, n)
     target = T.target(0.5)
@@ -357,6 +379,7 @@ def _segments(rng, n):
 _GENERATORS = {
     "camera": _camera,
     "near_tangent": _near_tangent,
+    "along_tube": _along_tube,
     "far_origin": _far_origin,
     "thin": _thin,
     "inside_tube": _inside_tube,

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._quartic import clamped_newton, quartic_breakpoints, regula_falsi, taylor2_step
+from ._quartic import accelerated_newton, clamped_newton, quartic_breakpoints, regula_falsi, taylor2_step
 from ._sharding import padded_size, ray_mesh, ray_spec
 from ._torus import Torus
 
@@ -117,6 +117,7 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
     finite = jnp.isfinite(dd) & jnp.isfinite(_dot(Q, Q))
     valid = finite & (dn > 0)
     dn_safe = jnp.where(valid, dn, 1)
+    one = dn_safe / dn_safe  # exactly 1, but XLA does not know it
     e = tuple(di / dn_safe for di in d)
 
     # Local frame: origin at the closest approach to the centre, lengths / R.
@@ -213,12 +214,13 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         y = u + v * x
         return (w * w + k * y * y) / (rr * rr) - 1
 
-    neg = [g_only(x) < 0 for x in xs]
+    gs = [g_only(x) for x in xs]
+    neg = [gi < 0 for gi in gs]
     change = [neg[i] != neg[i + 1] for i in range(len(xs) - 1)]
     if entry_only:
         change = [ch & neg[i + 1] for i, ch in enumerate(change)]
 
-    def polish(xl, xr, m_right):
+    def polish(xl, xr, m_right, g_l, g_r):
         # Start from the quartic's second-order Taylor model at the piece's
         # critical-point end (exact in the limit of a near-double root, where
         # Newton would only halve the error per step), else regula falsi.
@@ -229,11 +231,27 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         # Clamped Newton on the quartic (monotone and of one convexity on the
         # piece), then second-order steps on g, whose rounding error does not
         # grow as r1 / R shrinks and which stay fast at near-double roots.
-        x = clamped_newton(F_dF, x, xl, xr, n_quartic)
-        for _ in range(n_h):
-            g, dg, d2g = g_derivs(x)
+        x = accelerated_newton(F_dF, x, xl, xr, n_quartic)
+        # Second-order steps on g, the first from that point or from the
+        # piece's end where |g| is smaller, whichever step is shorter (from the
+        # end, only to a root of g's parabola inside the piece). Near a
+        # double root the expanded quartic is rounding noise (its Taylor
+        # start and Newton steps wander), whereas g, evaluated from the
+        # point, is a clean parabola about the critical point there; in a
+        # flat stretch the end's step is long and the Newton point is kept.
+        end = jnp.where(jnp.abs(g_l) <= jnp.abs(g_r), xl, xr)
+
+        def g_step(x, derivs):
+            g, dg, d2g = derivs
             newton = jnp.clip(x - g / jnp.where(dg != 0, dg, 1), xl, xr)
-            x = taylor2_step(x, g, dg, d2g, xl, xr, newton)
+            return taylor2_step(x, g, dg, d2g, xl, xr, newton)
+
+        from_x = g_step(x, g_derivs(x))
+        # From the end only a root of the parabola counts (no Newton fallback).
+        from_end = taylor2_step(end, *g_derivs(end), xl, xr, jnp.full_like(end, jnp.inf))
+        x = jnp.where(jnp.abs(from_end - end) < jnp.abs(from_x - x), from_end, from_x)
+        for _ in range(n_h - 1):
+            x = g_step(x, g_derivs(x))
         return x
 
     def to_t(x):
@@ -247,15 +265,20 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         # Polish only the first piece whose ends differ in sign.
         # Pieces alternate: [lo, m1], [m1, i1], [i1, m2], ... so the critical
         # point is the right end of even pieces and the left end of odd ones.
-        xl, xr, m_right = xs[-2], xs[-1], False
+        xl, xr, m_right, g_l, g_r = xs[-2], xs[-1], False, gs[-2], gs[-1]
         for i in reversed(range(len(change) - 1)):
             xl = jnp.where(change[i], xs[i], xl)
             xr = jnp.where(change[i], xs[i + 1], xr)
+            g_l = jnp.where(change[i], gs[i], g_l)
+            g_r = jnp.where(change[i], gs[i + 1], g_r)
             m_right = jnp.where(change[i], i % 2 == 0, m_right)
         found = change[0]
         for ch in change[1:]:
             found = found | ch
-        x = polish(xl, xr, m_right)
+        # Divided by an exact 1: XLA stores a quotient instead of re-running
+        # the selection chain, which reads every breakpoint, in each consumer.
+        xl, xr, g_l, g_r = (x / one for x in (xl, xr, g_l, g_r))
+        x = polish(xl, xr, m_right, g_l, g_r)
         t = to_t(x)
         ok = candidate & found & (t > t_min) & (t <= t_max_pad)
         # The same quotient again, with the mask inside: XLA then stores the
@@ -272,7 +295,7 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
     side = (A[1] * ref[2] - A[2] * ref[1], A[2] * ref[0] - A[0] * ref[2], A[0] * ref[1] - A[1] * ref[0])
     t_best = inf
     for i in reversed(range(len(change))):
-        x = polish(xs[i], xs[i + 1], i % 2 == 0)
+        x = polish(xs[i], xs[i + 1], i % 2 == 0, gs[i], gs[i + 1])
         Xp = _axpy(x, ep, X0p)
         phi = jnp.arctan2(_dot(Xp, side), _dot(Xp, ref))
         phi = jnp.where(phi < 0, phi + 2 * math.pi, phi)

@@ -62,6 +62,42 @@ def clamped_newton(
     return x
 
 
+def accelerated_newton(
+    f_df: Callable[[FloatArr], tuple[FloatArr, FloatArr]],
+    x: FloatArr,
+    lo: FloatArr,
+    hi: FloatArr,
+    n_iter: int,
+    orders: tuple[int, ...] = (2, 4),
+) -> FloatArr:
+    """:func:`clamped_newton` whose steps after the first also try ``m``
+    times the Newton step for each ``m`` in ``orders`` (Newton on
+    ``f**(1/m)``); the longest that does not cross the root (``f`` keeps its
+    sign) and stays in ``[lo, hi]`` is taken.
+
+    On the Fourier side of a monotone piece of constant convexity a Newton
+    step never crosses the root, but where the quartic looks like
+    ``(x - c)**4`` (roots clustered far from ``x``, as on a ray that grazes
+    the tube's wall from inside along its length) it only removes a quarter
+    of the distance per step: five steps left such roots unconverged, and
+    more plain steps did not help. The longer steps are exact there, and
+    near a simple root, where they would overshoot, the plain step is taken.
+    """
+    mid = 0.5 * (lo + hi)
+    for i in range(n_iter):
+        f, df = f_df(x)
+        step = (x * df - f) / df
+        newton = jnp.clip(jnp.where(step == step, step, mid), lo, hi)
+        if i > 0:
+            q = f / jnp.where(df != 0, df, 1)
+            for m in orders:
+                long = x - m * q
+                keep = (long >= lo) & (long <= hi) & ((f_df(long)[0] < 0) == (f < 0))
+                newton = jnp.where(keep, long, newton)
+        x = newton
+    return x
+
+
 def taylor2_step(
     x: FloatArr, f: FloatArr, df: FloatArr, d2f: FloatArr, lo: FloatArr, hi: FloatArr, fallback: FloatArr
 ) -> FloatArr:
