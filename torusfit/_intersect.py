@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._quartic import accelerated_newton, clamped_newton, quartic_breakpoints, regula_falsi, taylor2_step
+from ._quartic import accelerated_newton, quartic_breakpoints, regula_falsi, taylor2_step
 from ._sharding import padded_size, ray_mesh, ray_spec
 from ._torus import Torus
 
@@ -228,9 +228,9 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         fe, dfe = F_dF(e)
         d2fe = (12 * e + 6 * B) * e + 2 * C2
         x = taylor2_step(e, fe, dfe, d2fe, xl, xr, regula_falsi(xl, xr, F_dF(xl)[0], F_dF(xr)[0]))
-        # Clamped Newton on the quartic (monotone and of one convexity on the
-        # piece), then second-order steps on g, whose rounding error does not
-        # grow as r1 / R shrinks and which stay fast at near-double roots.
+        # Newton on the quartic (monotone and of one convexity on the piece;
+        # longer steps where they do not cross the root), then steps on g,
+        # whose rounding error does not grow as r1 / R shrinks.
         x = accelerated_newton(F_dF, x, xl, xr, n_quartic)
         # Second-order steps on g, the first from that point or from the
         # piece's end where |g| is smaller, whichever step is shorter (from the
