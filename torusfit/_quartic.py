@@ -54,12 +54,7 @@ def clamped_newton(
     of re-deriving the whole chain of earlier steps in every later one; a NaN
     step (only at an exact double root) restarts from the middle.
     """
-    mid = 0.5 * (lo + hi)
-    for _ in range(n_iter):
-        f, df = f_df(x)
-        step = (x * df - f) / df
-        x = jnp.clip(jnp.where(step == step, step, mid), lo, hi)
-    return x
+    return accelerated_newton(f_df, x, lo, hi, n_iter, orders=())
 
 
 def accelerated_newton(
