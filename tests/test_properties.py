@@ -418,6 +418,13 @@ def test_hits_satisfy_t_min_lt_t_le_t_max_and_are_the_first_in_range(dtype, toru
 @pytest.mark.parametrize("dtype", DTYPES)
 @settings(max_examples=EXAMPLES, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])
 @example(torus=Geom([0, 0, 0], [0, 0, 1], 9.0, 4.5, 3.9375), seed=0)  # float64: ray 20 is lost
+# float64, ray 30: its root came out 9e-15 above t_max (|d| = 0.29, R = 5.3),
+# past room that did not scale with R / |d|.
+@example(
+    torus=Geom([1.9960191848356228, 6.579813815722449, -4.609037806292292], [0.0, 0.0, 1.0],
+               5.304602767205924, 2.4514955500161975, 3.421881145424241),
+    seed=403403,
+)
 @given(torus=tori(), seed=seeds)
 def test_t_max_is_inclusive(dtype, torus, seed):
     # t_max set to the free hit's own t keeps that hit (t <= t_max is inclusive).

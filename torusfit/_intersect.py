@@ -14,10 +14,10 @@ How the first root is found, and why this way:
 2. The bounding cylinder ``rho <= R + r1`` and slab ``|y| <= r2`` give an
    interval ``[lo, hi]`` that holds every root.
 3. The squared quartic ``F = g * g_plus`` (with ``g = (rho-R)^2 + k y^2 - r1^2``
-   and ``g_plus = (rho+R)^2 + k y^2 - r1^2``) is used only for its critical
-   points: the roots of ``F''`` (closed form) and ``F'`` (bracketed Newton) cut
-   ``[lo, hi]`` into pieces on which ``F`` is monotone, so each holds at most
-   one root of ``g``.
+   and ``g_plus = (rho+R)^2 + k y^2 - r1^2``) gives the critical points: the
+   roots of ``F''`` (closed form) and ``F'`` (Newton from the Fourier side of
+   each monotone piece of ``F'``) cut ``[lo, hi]`` into pieces on which ``F``
+   is monotone and of one convexity, so each holds at most one root of ``g``.
 4. Which pieces hold a root is decided from the sign of the *un-squared*
    distance-like function ``h = sqrt((rho-R)^2 + k y^2) - r1`` evaluated
    directly at the piece ends. Its rounding error is a few ulps of the torus
@@ -25,7 +25,9 @@ How the first root is found, and why this way:
    cancellation. Ghost roots of the squared form (``g_plus = 0``, on the inner
    sheet of spindle tori) never change the sign of ``h``, so spindle and horn
    tori are intersected exactly.
-5. The first root is polished by bracketed Newton on ``h``.
+5. The first root is found by Newton on ``F`` from the Fourier end of its
+   piece (no bracket needed), the last steps on ``F`` evaluated from the
+   point, then polished by second-order steps on ``g``.
 
 Derivatives come from the implicit function theorem in a ``custom_jvp``:
 ``dt = -dG/dtheta / dG/dt`` with ``G`` the implicit function in world
@@ -43,7 +45,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._quartic import accelerated_newton, quartic_breakpoints, regula_falsi, taylor2_step
+from ._quartic import accelerated_newton, quartic_breakpoints, taylor2_step
 from ._sharding import padded_size, ray_mesh, ray_spec
 from ._torus import Torus
 
@@ -206,6 +208,22 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         d2g = 2 * (drho * drho + w * d2rho + k * v * v)
         return g, dg, d2g
 
+    def F_point(x):
+        # The quartic as g * g_plus (g_plus = g + 4 rho) with its derivative,
+        # from the point: near a root its rounding error is that of g, not
+        # the expanded polynomial's, which is noise there for thin tori.
+        Xp = _axpy(x, ep, X0p)
+        rho2 = _dot(Xp, Xp)
+        pos = rho2 > 0
+        inv_rho = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, rho2, 1)), 0)
+        rho = rho2 * inv_rho
+        drho = _dot(Xp, ep) * inv_rho
+        w = rho - 1
+        y = u + v * x
+        g = w * w + k * y * y - rr * rr
+        dg = 2 * (w * drho + k * y * v)
+        return g * (g + 4 * rho), dg * (2 * g + 4 * rho) + 4 * g * drho
+
     def g_only(x):
         # Divided by rr^2 (the implicit G of the world frame): XLA then stores
         # the value instead of recomputing it in every consumer.
@@ -220,18 +238,16 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
     if entry_only:
         change = [ch & neg[i + 1] for i, ch in enumerate(change)]
 
-    def polish(xl, xr, m_right, g_l, g_r):
-        # Start from the quartic's second-order Taylor model at the piece's
-        # critical-point end (exact in the limit of a near-double root, where
-        # Newton would only halve the error per step), else regula falsi.
-        e = jnp.where(m_right, xr, xl)
-        fe, dfe = F_dF(e)
-        d2fe = (12 * e + 6 * B) * e + 2 * C2
-        x = taylor2_step(e, fe, dfe, d2fe, xl, xr, regula_falsi(xl, xr, F_dF(xl)[0], F_dF(xr)[0]))
-        # Newton on the quartic (monotone and of one convexity on the piece;
-        # longer steps where they do not cross the root), then steps on g,
-        # whose rounding error does not grow as r1 / R shrinks.
-        x = accelerated_newton(F_dF, x, xl, xr, n_quartic)
+    def polish(xl, xr, start_right, g_l, g_r):
+        # Newton on the quartic (monotone and of one convexity on the piece)
+        # from the piece's Fourier end, the one away from the critical point,
+        # so the iterates approach the root from one side without a bracket
+        # (from the critical end, where F' is 0, a step overshot to the far
+        # end and crept back). Longer steps where they do not cross the root;
+        # the last two steps evaluate F from the point.
+        x = jnp.where(start_right, xr, xl)
+        x = accelerated_newton(F_dF, x, xl, xr, n_quartic - 2)
+        x = accelerated_newton(F_point, x, xl, xr, 2, orders=())
         # Second-order steps on g, the first from that point or from the
         # piece's end where |g| is smaller, whichever step is shorter (from the
         # end, only to a root of g's parabola inside the piece). Near a
@@ -258,27 +274,29 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         return (l0 + x * R) / dn_safe
 
     # A root polished to within rounding above t_max is the hit at t_max: it
-    # is kept and clamped, so that t <= t_max stays inclusive.
-    t_max_pad = t_max + 8 * eps * (jnp.abs(t_max) + jnp.abs(l0) / dn_safe)
+    # is kept and clamped, so that t <= t_max stays inclusive. (The root is
+    # found to a few ulps of the frame's unit R, so R / |d| is in the room.)
+    t_max_pad = t_max + 8 * eps * (jnp.abs(t_max) + (jnp.abs(l0) + R) / dn_safe)
 
     if segment is None:
         # Polish only the first piece whose ends differ in sign.
         # Pieces alternate: [lo, m1], [m1, i1], [i1, m2], ... so the critical
-        # point is the right end of even pieces and the left end of odd ones.
-        xl, xr, m_right, g_l, g_r = xs[-2], xs[-1], False, gs[-2], gs[-1]
+        # point is the right end of even pieces and the left end of odd ones,
+        # and Newton starts from the other end.
+        xl, xr, start_right, g_l, g_r = xs[-2], xs[-1], True, gs[-2], gs[-1]
         for i in reversed(range(len(change) - 1)):
             xl = jnp.where(change[i], xs[i], xl)
             xr = jnp.where(change[i], xs[i + 1], xr)
             g_l = jnp.where(change[i], gs[i], g_l)
             g_r = jnp.where(change[i], gs[i + 1], g_r)
-            m_right = jnp.where(change[i], i % 2 == 0, m_right)
+            start_right = jnp.where(change[i], i % 2 == 1, start_right)
         found = change[0]
         for ch in change[1:]:
             found = found | ch
         # Divided by an exact 1: XLA stores a quotient instead of re-running
         # the selection chain, which reads every breakpoint, in each consumer.
         xl, xr, g_l, g_r = (x / one for x in (xl, xr, g_l, g_r))
-        x = polish(xl, xr, m_right, g_l, g_r)
+        x = polish(xl, xr, start_right, g_l, g_r)
         t = to_t(x)
         ok = candidate & found & (t > t_min) & (t <= t_max_pad)
         # The same quotient again, with the mask inside: XLA then stores the
@@ -295,7 +313,7 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
     side = (A[1] * ref[2] - A[2] * ref[1], A[2] * ref[0] - A[0] * ref[2], A[0] * ref[1] - A[1] * ref[0])
     t_best = inf
     for i in reversed(range(len(change))):
-        x = polish(xs[i], xs[i + 1], i % 2 == 0, gs[i], gs[i + 1])
+        x = polish(xs[i], xs[i + 1], i % 2 == 1, gs[i], gs[i + 1])
         Xp = _axpy(x, ep, X0p)
         phi = jnp.arctan2(_dot(Xp, side), _dot(Xp, ref))
         phi = jnp.where(phi < 0, phi + 2 * math.pi, phi)

@@ -65,7 +65,7 @@ def accelerated_newton(
     n_iter: int,
     orders: tuple[int, ...] = (2, 4),
 ) -> FloatArr:
-    """:func:`clamped_newton` whose steps after the first also try ``m``
+    """:func:`clamped_newton` whose steps also try ``m``
     times the Newton step for each ``m`` in ``orders`` (Newton on
     ``f**(1/m)``); the longest that does not cross the root (``f`` keeps its
     sign) and stays in ``[lo, hi]`` is taken.
@@ -83,12 +83,11 @@ def accelerated_newton(
         f, df = f_df(x)
         step = (x * df - f) / df
         newton = jnp.clip(jnp.where(step == step, step, mid), lo, hi)
-        if i > 0:
-            q = f / jnp.where(df != 0, df, 1)
-            for m in orders:
-                long = x - m * q
-                keep = (long >= lo) & (long <= hi) & ((f_df(long)[0] < 0) == (f < 0))
-                newton = jnp.where(keep, long, newton)
+        q = f / jnp.where(df != 0, df, 1)
+        for m in orders:
+            long = x - m * q
+            keep = (long >= lo) & (long <= hi) & ((f_df(long)[0] < 0) == (f < 0))
+            newton = jnp.where(keep, long, newton)
         x = newton
     return x
 
@@ -109,9 +108,10 @@ def taylor2_step(
     qq = -(df + jnp.where(df >= 0, sq, -sq))
     best = fallback
     best_d = jnp.full_like(x, jnp.inf)
-    for cand in (2 * f / jnp.where(qq != 0, qq, 1), qq / jnp.where(d2f != 0, d2f, 1)):
+    # The second root exists only where the model is a true parabola.
+    for cand, exists in ((2 * f / jnp.where(qq != 0, qq, 1), qq != 0), (qq / jnp.where(d2f != 0, d2f, 1), d2f != 0)):
         y = x + cand
-        ok = real & (y >= lo) & (y <= hi) & (jnp.abs(cand) < best_d)
+        ok = real & exists & (y >= lo) & (y <= hi) & (jnp.abs(cand) < best_d)
         best = jnp.where(ok, y, best)
         best_d = jnp.where(ok, jnp.abs(cand), best_d)
     return best
@@ -164,12 +164,38 @@ def quartic_breakpoints(
         x = clamped_newton(dcubic, x, a, b, n_iter)
         return jnp.where(change, x, a)
 
-    m1 = root_in(lo, i1, f_lo, f_i1, i1)
+    def outer_root(a, b, fa, fb, e, right):
+        # On [lo, i1] and [i2, hi] the monic cubic F'/4 = f(e) + f'(e) z +
+        # f''(e) z^2 / 2 + z^3 (z = x - e, e the end nearer the inflection)
+        # has its last three terms of one sign, so the root of each one-term
+        # model bounds the root from the far side: the least of the three
+        # lies on the Fourier side, within a factor 3 of the root. (The
+        # quadratic model alone starts Newton far off where F'' has nearly
+        # double or complex roots: F' is then cubic-flat and each step took
+        # only a third of the way.)
+        change = (fa < 0) != (fb < 0)
+        fe, dfe = dcubic(e)
+        d2fe = jnp.abs(6 * e + 2 * b3)
+        r = jnp.abs(fe)
+        big = jnp.asarray(jnp.inf, r.dtype)
+        z = jnp.minimum(jnp.cbrt(r), jnp.where(dfe != 0, r / jnp.where(dfe != 0, jnp.abs(dfe), 1), big))
+        z = jnp.minimum(z, jnp.where(d2fe != 0, jnp.sqrt(2 * r / jnp.where(d2fe != 0, d2fe, 1)), big))
+        x = jnp.clip(jnp.where(right, e + z, e - z), a, b)
+        x = clamped_newton(dcubic, x, a, b, n_iter)
+        # Without a root F' has one sign: F'' > 0 here, so F' < 0 makes the
+        # piece [a, b] one like [lo, m1] (Fourier side on the left), F' > 0
+        # one like [m1, i1] (Fourier side on the right).
+        return jnp.where(change, x, jnp.where(fa < 0, b, a))
+
+    m1 = outer_root(lo, i1, f_lo, f_i1, i1, False)
     # F' is monotone on [i1, i2], so at most one of its halves holds a root.
     left = (f_i1 < 0) != (f_mid < 0)
     a = jnp.where(left, i1, mid)
     b = jnp.where(left, mid, i2)
     m2 = root_in(a, b, jnp.where(left, f_i1, f_mid), jnp.where(left, f_mid, f_i2), jnp.where(left, i1, i2))
     m2 = jnp.maximum(m2, i1)
-    m3 = root_in(i2, hi, f_i2, f_hi, i2)
+    # Without a root F' > 0 on [i1, i2] (where F'' < 0) makes the piece one
+    # like [i1, m2], F' < 0 one like [m2, i2].
+    m2 = jnp.where((f_i1 < 0) != (f_i2 < 0), m2, jnp.where(f_i1 > 0, i2, i1))
+    m3 = outer_root(i2, hi, f_i2, f_hi, i2, True)
     return m1, i1, m2, i2, m3
