@@ -13,12 +13,21 @@ import jax.numpy as jnp
 
 
 def least_squares(fn, theta0, args, *, max_steps: int):
-    """Minimise ``0.5 |fn(theta, args)|^2``; returns ``(theta, converged, steps)``."""
+    """Minimise ``0.5 |fn(theta, args)|^2``; returns ``(theta, converged, steps)``.
+
+    ``theta`` is a dimensionless step that starts at 0. jaxopt's step test,
+    ``|delta| <= xtol (|theta| - xtol)``, is relative to ``|theta|`` and so
+    never holds near 0: the solver sees ``theta + 1`` instead, which makes
+    the test an absolute one. (Without it a solve started at the optimum
+    could stop only on its gradient test, which rounding of the residuals
+    can keep just above ``gtol`` in float64.)
+    """
     import jaxopt  # noqa: PLC0415  (lazy on purpose: see the module docstring)
 
     tol = 1e-5 if jnp.finfo(theta0.dtype).bits <= 32 else 1e-10
+    shift = jnp.ones_like(theta0)
     solver = jaxopt.LevenbergMarquardt(
-        residual_fun=lambda theta, a: fn(theta, a),
+        residual_fun=lambda w, a: fn(w - shift, a),
         maxiter=max_steps,
         tol=tol,
         xtol=tol,
@@ -29,6 +38,6 @@ def least_squares(fn, theta0, args, *, max_steps: int):
         implicit_diff=False,
         jit=True,
     )
-    theta, state = solver.run(theta0, args)
+    w, state = solver.run(theta0 + shift, args)
     converged = state.iter_num < max_steps
-    return theta, converged, state.iter_num
+    return w - shift, converged, state.iter_num
