@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
@@ -34,6 +35,27 @@ def sorted_quadratic_roots(
     lo, hi = jnp.minimum(big, small), jnp.maximum(big, small)
     vertex = -0.5 * b
     return jnp.where(real, lo, vertex), jnp.where(real, hi, vertex), real
+
+
+# First guesses for cbrt from the bits (the exponent divided by 3): within
+# about 5%. (Per dtype: the integer type of its width and the bias term.)
+_CBRT_BITS = {
+    jnp.dtype(jnp.float32): (jnp.int32, 0x2A5137A0),
+    jnp.dtype(jnp.float64): (jnp.int64, 0x2A9F7893782DA1CE),
+}
+
+
+def cbrt_upper(r: FloatArr) -> FloatArr:
+    """An upper bound within 0.3% on ``cbrt(r)`` for normal ``r > 0``, without
+    ``jnp.cbrt`` (which XLA on CPU runs about 30x slower than a multiply:
+    it was a tenth of the kernel's time). A guess from the bits, then one
+    Newton step, which never lands below the root (AM-GM), widened by a few
+    ulps against rounding."""
+    if r.dtype not in _CBRT_BITS:
+        return jnp.cbrt(r)
+    itype, bias = _CBRT_BITS[r.dtype]
+    y = jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(r, itype) // 3 + bias, r.dtype)
+    return (2 * y + r / (y * y)) * ((1 + 4 * jnp.finfo(r.dtype).eps) / 3)
 
 
 def clamped_newton(
@@ -178,7 +200,7 @@ def quartic_breakpoints(
         d2fe = jnp.abs(6 * e + 2 * b3)
         r = jnp.abs(fe)
         big = jnp.asarray(jnp.inf, r.dtype)
-        z = jnp.minimum(jnp.cbrt(r), jnp.where(dfe != 0, r / jnp.where(dfe != 0, jnp.abs(dfe), 1), big))
+        z = jnp.minimum(cbrt_upper(r), jnp.where(dfe != 0, r / jnp.where(dfe != 0, jnp.abs(dfe), 1), big))
         z = jnp.minimum(z, jnp.where(d2fe != 0, jnp.sqrt(2 * r / jnp.where(d2fe != 0, d2fe, 1)), big))
         x = jnp.clip(jnp.where(right, e + z, e - z), a, b)
         x = clamped_newton(dcubic, x, a, b, n_iter)
