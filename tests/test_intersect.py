@@ -281,3 +281,31 @@ def test_volume_and_size():
 
 def test_public_api():
     assert torusfit.Hit is not None and callable(torusfit.intersect)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_tiled_batches_match_the_single_pass_kernel(dtype):
+    # Above two tiles, rays against one torus run in a loop over tiles (with
+    # padding at the end); rays given their own t_max take the single-pass
+    # kernel. Both must give the same hits.
+    from torusfit._intersect import _TILE
+
+    n = 2 * _TILE + 1234
+    rng = np.random.default_rng(3)
+    T = _torus(dtype, r1=0.3)
+    o = (rng.normal(size=(n, 3)) * 2.5).astype(dtype)
+    d = (rng.normal(size=(n, 3)) * 0.5 - 0.2 * o).astype(dtype)
+    tiled = intersect(T, o, d)
+    single = intersect(T, o, d, t_max=np.full(n, np.inf, dtype))
+    assert 0.1 < float(np.mean(tiled.hit)) < 0.9
+    np.testing.assert_array_equal(np.asarray(tiled.hit), np.asarray(single.hit))
+    # The two programs round differently, and t of a grazing ray is
+    # ill-conditioned: compare the forward error along the normal.
+    h = np.asarray(single.hit)
+    t1, t2 = (np.asarray(x.t, np.float64)[h] for x in (tiled, single))
+    dn = np.linalg.norm(d[h].astype(np.float64), axis=-1)
+    cos = np.abs(np.sum(np.asarray(single.normal, np.float64)[h] * d[h], -1)) / dn
+    L = 1.3 + dn * t2
+    fwd = np.abs(t1 - t2) * dn * cos / L
+    assert fwd.max() <= 8 * np.finfo(dtype).eps, fwd.max()
+    np.testing.assert_array_equal(np.asarray(tiled.point)[~h], 0)

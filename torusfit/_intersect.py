@@ -523,9 +523,11 @@ def _sharded_kernel(mesh, has_segment):
 
 
 # Large batches against one torus run as a loop over tiles of this many rays:
-# the kernel's intermediates then stay in cache (measured 2x faster on CPU,
-# with bit-identical results).
-_TILE = 8192
+# the kernel's intermediates then stay in cache (measured 2x faster on CPU
+# than one pass, with bit-identical results). Tiles of 32,768 ran 1.1-1.6x
+# faster than tiles of 8,192 on 1M and 4M rays (fewer launches of each of the
+# kernel's ~130 fusions); 65,536 was no faster, 16,384 slower.
+_TILE = 32768
 
 
 # Jitted so that eager calls compile once per shape: lax.map over a fresh
