@@ -191,9 +191,10 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         df = ((4 * x + 3 * B) * x + 2 * C2) * x + D
         return f, df
 
-    def g_derivs(x):
+    def g_at(x):
         # g = (rho - 1)^2 + k y^2 - rr^2 from the point itself: its rounding
         # error is a few ulps of R whatever r1 / R, unlike the expanded quartic.
+        # Returns g, g', g'' and rho, rho' (XLA drops what a caller leaves).
         Xp = _axpy(x, ep, X0p)
         rho2 = _dot(Xp, Xp)
         pos = rho2 > 0
@@ -206,22 +207,16 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         g = w * w + k * y * y - rr * rr
         dg = 2 * (w * drho + k * y * v)
         d2g = 2 * (drho * drho + w * d2rho + k * v * v)
-        return g, dg, d2g
+        return g, dg, d2g, rho, drho
+
+    def g_derivs(x):
+        return g_at(x)[:3]
 
     def F_point(x):
         # The quartic as g * g_plus (g_plus = g + 4 rho) with its derivative,
         # from the point: near a root its rounding error is that of g, not
         # the expanded polynomial's, which is noise there for thin tori.
-        Xp = _axpy(x, ep, X0p)
-        rho2 = _dot(Xp, Xp)
-        pos = rho2 > 0
-        inv_rho = jnp.where(pos, jax.lax.rsqrt(jnp.where(pos, rho2, 1)), 0)
-        rho = rho2 * inv_rho
-        drho = _dot(Xp, ep) * inv_rho
-        w = rho - 1
-        y = u + v * x
-        g = w * w + k * y * y - rr * rr
-        dg = 2 * (w * drho + k * y * v)
+        g, dg, _, rho, drho = g_at(x)
         return g * (g + 4 * rho), dg * (2 * g + 4 * rho) + 4 * g * drho
 
     def g_only(x):
