@@ -101,7 +101,7 @@ def accelerated_newton(
     near a simple root, where they would overshoot, the plain step is taken.
     """
     mid = 0.5 * (lo + hi)
-    for i in range(n_iter):
+    for _ in range(n_iter):
         f, df = f_df(x)
         step = (x * df - f) / df
         newton = jnp.clip(jnp.where(step == step, step, mid), lo, hi)
@@ -157,9 +157,12 @@ def quartic_breakpoints(
     ``(i1 + i2) / 2`` of ``F'`` cut the interval into pieces on which ``F'`` is
     monotone and of constant convexity; ``F'`` has at most one root in
     ``[lo, i1]``, in ``[i1, i2]`` and in ``[i2, hi]``, found by clamped Newton.
-    Returns ``(m1, i1, m2, i2, m3)``, clipped to ``[lo, hi]``, where a piece
-    without a critical point ``m`` gets its left end (which only splits a
-    monotone piece in two).
+    Returns ``(m1, i1, m2, i2, m3)``, clipped to ``[lo, hi]``. A piece
+    without a critical point gets ``m`` at the end that makes it one piece
+    whose Fourier side is the end away from ``m``, as for a true critical
+    point: then the pieces alternate, critical point on the right of
+    ``[lo, m1]``, ``[i1, m2]``, ``[i2, m3]`` and on the left of the others,
+    and a root's Newton start is known from the piece's index.
     """
     b3, c3, d3 = 0.75 * B, 0.5 * C, 0.25 * D  # F'/4 = x^3 + b3 x^2 + c3 x + d3
 
