@@ -246,10 +246,10 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         # Second-order steps on g, the first from that point or from the
         # piece's end where |g| is smaller, whichever step is shorter (from the
         # end, only to a root of g's parabola inside the piece). Near a
-        # double root the expanded quartic is rounding noise (its Taylor
-        # start and Newton steps wander), whereas g, evaluated from the
-        # point, is a clean parabola about the critical point there; in a
-        # flat stretch the end's step is long and the Newton point is kept.
+        # double root the expanded quartic is rounding noise (its Newton
+        # steps wander), whereas g, evaluated from the point, is a clean
+        # parabola about the critical point there; in a flat stretch the
+        # end's step is long and the Newton point is kept.
         end = jnp.where(jnp.abs(g_l) <= jnp.abs(g_r), xl, xr)
 
         def g_step(x, derivs):

@@ -189,9 +189,10 @@ def quartic_breakpoints(
         x = clamped_newton(dcubic, x, a, b, n_iter)
         return jnp.where(change, x, a)
 
-    def outer_root(a, b, fa, fb, e, right):
+    def outer_root(a, b, fa, fb, right):
         # On [lo, i1] and [i2, hi] the monic cubic F'/4 = f(e) + f'(e) z +
-        # f''(e) z^2 / 2 + z^3 (z = x - e, e the end nearer the inflection)
+        # f''(e) z^2 / 2 + z^3 (z = x - e, e = i1 or i2, the end nearer the
+        # inflection)
         # has its last three terms of one sign, so the root of each one-term
         # model bounds the root from the far side: the least of the three
         # lies on the Fourier side, within a factor 3 of the root. (The
@@ -199,7 +200,8 @@ def quartic_breakpoints(
         # double or complex roots: F' is then cubic-flat and each step took
         # only a third of the way.)
         change = (fa < 0) != (fb < 0)
-        fe, dfe = dcubic(e)
+        e, fe = (a, fa) if right else (b, fb)
+        dfe = (3 * e + 2 * b3) * e + c3
         d2fe = jnp.abs(6 * e + 2 * b3)
         r = jnp.abs(fe)
         big = jnp.asarray(jnp.inf, r.dtype)
@@ -212,7 +214,7 @@ def quartic_breakpoints(
         # one like [m1, i1] (Fourier side on the right).
         return jnp.where(change, x, jnp.where(fa < 0, b, a))
 
-    m1 = outer_root(lo, i1, f_lo, f_i1, i1, False)
+    m1 = outer_root(lo, i1, f_lo, f_i1, right=False)
     # F' is monotone on [i1, i2], so at most one of its halves holds a root.
     left = (f_i1 < 0) != (f_mid < 0)
     a = jnp.where(left, i1, mid)
@@ -222,5 +224,5 @@ def quartic_breakpoints(
     # Without a root F' > 0 on [i1, i2] (where F'' < 0) makes the piece one
     # like [i1, m2], F' < 0 one like [m2, i2].
     m2 = jnp.where((f_i1 < 0) != (f_i2 < 0), m2, jnp.where(f_i1 > 0, i2, i1))
-    m3 = outer_root(i2, hi, f_i2, f_hi, i2, True)
+    m3 = outer_root(i2, hi, f_i2, f_hi, right=True)
     return m1, i1, m2, i2, m3
