@@ -13,6 +13,7 @@ import data_synth
 import torusfit
 from torusfit import Torus
 from torusfit._bench.fit import make_case
+from torusfit._fit import _solve
 
 # coarse= for fit_core: no coarse first pass, so both passes run in one loop
 # and the solve is traced and compiled once (the test's time is compiling).
@@ -254,13 +255,17 @@ def test_coarse_first_pass_reaches_the_full_data_answer():
     assert bool(full.converged) and bool(coarse.converged), (full.message, coarse.message)
     a = np.asarray(torusfit._fit._params.report_vector(full.torus, False))
     b = np.asarray(torusfit._fit._params.report_vector(coarse.torus, False))
-    assert np.all(np.abs(a - b)[[0, 1, 2, 5, 6]] < 0.05 * np.asarray(full.stderr)[[0, 1, 2, 5, 6]]), (a, b)
+    # Within the float32 solver's resolution: it ends on a rejected step of
+    # less than 0.2 standard errors (_solve._settle); a pass that went
+    # elsewhere would be off by whole standard errors.
+    tol = 2 * _solve._settle(jnp.float32)
+    assert np.all(np.abs(a - b)[[0, 1, 2, 5, 6]] < tol * np.asarray(full.stderr)[[0, 1, 2, 5, 6]]), (a, b)
     # (the report vectors give the axis as angles at their own axis: compare the axes)
     # (from the cross product in float64: acos of a float32 dot product near 1
     # resolves no angle below ~3e-4 rad)
     ax, bx = np.asarray(full.torus.axis, np.float64), np.asarray(coarse.torus.axis, np.float64)
     angle = math.atan2(np.linalg.norm(np.cross(ax, bx)), float(ax @ bx))
-    assert angle < 0.05 * float(jnp.min(full.stderr[3:5])), angle
+    assert angle < tol * float(jnp.min(full.stderr[3:5])), angle
 
 
 def test_float32_solvers_reach_the_float64_optimum():
@@ -410,7 +415,8 @@ def test_the_start_sees_each_pixel_of_a_small_scan_once(monkeypatch):
     monkeypatch.setattr(_api, "initial_guess", capture)
     scan = data_synth.synth("random", seed=0)
     depth = np.asarray(scan.depth, np.float32)
-    assert np.isfinite(depth).sum() < _api.N_NORMALS  # the sample has repeats
+    # A sample larger than the returns: it has repeats.
+    monkeypatch.setattr(_api, "N_NORMALS", int(np.isfinite(depth).sum()) + 1000)
     o, d = scan.rays()
     with pytest.raises(Seen):
         torusfit.fit(o, d, depth)

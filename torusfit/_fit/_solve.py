@@ -64,6 +64,14 @@ def _tolerances(dtype):
     return (1e-5, 5e-7) if jnp.finfo(dtype).bits <= 32 else (1e-8, 1e-11)
 
 
+def _settle(dtype) -> float:
+    """A float32 trust-region solve also ends on a rejected step that would
+    move the parameters by less than this many standard errors (see
+    :class:`NoiseFloorTrustRegion`); float64 solves run to the Cauchy test
+    (they are the reference, and ``jax.grad`` of a fit assumes the optimum)."""
+    return 0.2 if jnp.finfo(dtype).bits <= 32 else 0.0
+
+
 class _FloorState(eqx.Module):
     inner: eqx.Module
     floor: jax.Array
@@ -91,12 +99,27 @@ class NoiseFloorTrustRegion(optx.AbstractSearch):
 
     Rejections because the model is wrong (a larger change of the loss) are
     unaffected.
+
+    With ``settle > 0`` a rejected step also ends the solve (and is not
+    taken) when it is statistically negligible: the change of the residuals
+    it predicts, ``|J dy|^2``, is below ``settle^2`` times the residuals'
+    mean square ``|r|^2 / n`` (n nonzero residuals), i.e. it moves the
+    parameters by less than ``settle`` standard errors in the metric of
+    ``J^T J``. Near the optimum of a robust depth fit the loss is rough at
+    that scale (rays switching between crossings, inliers near the loss's
+    bend): the classical test rejects such steps, shrinks the region and
+    creeps on with tiny accepted steps (10-40 steps on a pipe elbow).
+    Accepted steps, however small, go on: a creep that lowers the loss
+    reaches the minimum that the short-arc refits compare (ending on small
+    accepted steps too left one of them 3 standard errors short of it,
+    flagged as another minimum).
     """
 
     rtol: float
     atol: float
     norm: Callable
     eps: float
+    settle: float = 0.0
     inner: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
 
     def init(self, y, f_info_struct):
@@ -118,12 +141,15 @@ class NoiseFloorTrustRegion(optx.AbstractSearch):
         predicted = jnp.sum(r * j_dy) + 0.5 * jnp.sum(j_dy * j_dy)
         noise = self.eps * r.size**0.5 * loss
         floor = ~accept & ~first_step & (jnp.abs(actual) <= noise) & (jnp.abs(predicted) <= noise)
-        return step_size, accept | small | floor, result, _FloorState(inner, floor)
+        n = jnp.maximum(jnp.sum(r != 0), 1)
+        settled = ~accept & ~first_step & (jnp.sum(j_dy * j_dy) * n <= self.settle**2 * 2 * loss)
+        return step_size, accept | small | floor, result, _FloorState(inner, floor | settled)
 
 
 def _ends_at_floor(cls):
     """``cls`` (an optimistix Gauss-Newton solver) that also ends on a step
-    its :class:`NoiseFloorTrustRegion` took at the noise floor."""
+    its :class:`NoiseFloorTrustRegion` took at the noise floor or found
+    negligible (``floor``)."""
 
     class Solver(cls):
         def terminate(self, fn, y, args, options, state, tags):
@@ -146,7 +172,7 @@ def _solver(name: str, dtype):
     rtol, atol = _tolerances(dtype)
     trust_region = {"levenberg-marquardt": _LevenbergMarquardt, "dogleg": _Dogleg}
     if name in trust_region:
-        search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm, float(jnp.finfo(dtype).eps))
+        search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm, float(jnp.finfo(dtype).eps), _settle(dtype))
         solver = trust_region[name](rtol=rtol, atol=atol, norm=optx.rms_norm)
         return eqx.tree_at(lambda s: s.search, solver, search)
     if name == "gauss-newton":
