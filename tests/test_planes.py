@@ -21,7 +21,7 @@ from torusfit._fit._planes import plane_pixels
 
 
 def _mask(scan, **kwargs):
-    # As fit() calls it: normals at a sample of 8192 pixels, distances at all.
+    # As fit() calls it: normals at a sample of N_NORMALS pixels, distances at all.
     o, d = (jnp.asarray(x, jnp.float32) for x in scan.rays())
     depth = np.asarray(scan.depth, np.float32)
     valid = np.isfinite(depth)
@@ -107,3 +107,23 @@ def test_fit_through_an_occluding_board():
     inl = np.asarray(res.inliers)
     assert not np.any(inl & (label == 1))
     assert np.sum(inl & (label == 0)) > 0.8 * np.sum(np.isfinite(depth) & (label == 0))
+
+
+def test_a_flat_tubes_top_taken_for_a_plane_is_fitted_after_all():
+    # The benchmark's elliptical scan 8 (r2/r1 = 0.68, seen from above at
+    # 0.6 m): the tube's flat top passes the plane tests (41% of the
+    # returns). The torus fitted to the rest explains those returns, so the
+    # fit is repeated with them; before, it used 58% of the returns and
+    # missed the truth-started fit's optimum by up to 6 Cramer-Rao sigmas.
+    from torusfit._bench.fit import crb, make_case, param_errors
+
+    case = make_case("elliptical", 8)
+    mask, _, torus_px, _ = _mask(case.scan)
+    assert np.sum(mask & torus_px) > 0.3 * np.sum(torus_px)  # the case this test is about
+    res = torusfit.fit_scan(case.scan, model="elliptical")
+    assert bool(res.converged), res.message
+    valid = np.isfinite(np.asarray(case.scan.depth))
+    assert np.sum(np.asarray(res.inliers) & valid) > 0.95 * np.sum(valid)
+    cov, _ = crb(case, True)
+    z = param_errors(res.torus, case.scan.truth, True) / np.sqrt(np.diag(cov))
+    assert np.all(np.abs(z) < 4), z

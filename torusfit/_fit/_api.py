@@ -22,7 +22,7 @@ from .._torus import Torus
 from ._init import initial_guess
 from ._normals import normals_at_pixels, normals_from_depth, normals_from_points
 from ._planes import plane_pixels
-from ._residuals import LOSSES
+from ._residuals import LOSSES, depth_residuals
 from ._result import FLAG_AMBIGUOUS, FLAG_DEGENERATE_START, FLAG_MISMATCH, FitResult
 from ._solve import BACKENDS, MIN_VALID, REJECT, SOLVERS, fit_core
 
@@ -124,6 +124,31 @@ def _start(points, normals, nvalid, model, key, init):
     return best[0], bool(best[1].degenerate)
 
 
+# A plane set aside whose returns the fitted torus explains, more than this
+# fraction of them within the inlier band, was the torus's own surface (the
+# flat top of a flat-sectioned torus seen from above passes the plane tests
+# over 40% of the returns): the fit is repeated with them.
+PLANE_EXPLAINED = 0.5
+PLANE_CHECK = 1024
+
+
+@stored_jit("explained")
+def _explained(torus: Torus, scale, o, d, depth, mask):
+    """Which rays (of ``mask``) the ``torus`` explains: the fit's own depth
+    residual within ``REJECT * scale``."""
+    return mask & (jnp.abs(depth_residuals(torus, o, d, depth, mask)) <= REJECT * scale)
+
+
+def _explained_fraction(torus: Torus, scale, o, d, depth) -> float:
+    """The fraction of the rays whose measured ``depth`` the ``torus``
+    explains (:func:`_explained`), on at most ``PLANE_CHECK`` evenly spaced
+    ones (padded to that size: one compiled program)."""
+    n = min(depth.size, PLANE_CHECK)
+    take = np.concatenate([np.arange(n) * depth.size // n, np.zeros(PLANE_CHECK - n, np.int64)])
+    ok = _explained(torus, scale, o[take], d[take], depth[take], np.arange(PLANE_CHECK) < n)
+    return float(np.sum(np.asarray(ok))) / n
+
+
 def _set_planes_aside(points, valid, sample, normals, has_normal, ranges=None, image=False):
     """``valid`` and the sample's ``has_normal`` without the measurements on
     large planes (:func:`torusfit._fit._planes.plane_pixels`)."""
@@ -136,8 +161,11 @@ def _set_planes_aside(points, valid, sample, normals, has_normal, ranges=None, i
 
 # Pixels of an image at which the automatic start and the plane finder get
 # normals (all of them in smaller images): a sample costs a fraction of the
-# whole image (0.5 s at 640x480).
-N_NORMALS = 8192
+# whole image (0.5 s at 640x480). 2048 of them fit 160x120 scans in half the
+# time of 8192 (median 60-67 against 100-136 ms over 56 scans of the depth
+# families, alternating on the same scans), with the same successes: the
+# start only has to land in the solver's basin.
+N_NORMALS = 2048
 
 
 def _pixel_sample(valid: np.ndarray, size: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -447,6 +475,7 @@ def fit(
             normals = normals.astype(depth.dtype)
         normals, nvalid, sampled = np.reshape(normals, (-1, 3)), np.reshape(nvalid, -1), points.reshape(-1, 3)
     normals, nvalid = np.asarray(normals), np.asarray(nvalid)
+    all_valid = valid
     if remove_planes:
         ranges = np.where(valid, depth * np.linalg.norm(d, axis=-1), 0)
         valid, nvalid = _set_planes_aside(points, valid, sample, normals, nvalid, ranges, image=depth.ndim >= 2)
@@ -458,6 +487,13 @@ def fit(
         kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
     result = run(start)
+    aside = (all_valid & ~valid).reshape(-1)
+    if aside.any() and _explained_fraction(result.torus, result.scale, *(x[aside] for x in flat)) > PLANE_EXPLAINED:
+        valid = all_valid
+        run = functools.partial(run.func, flat, valid.reshape(-1), **run.keywords)
+        first_steps = result.iterations
+        result = run(result.torus)
+        result = eqx.tree_at(lambda r: r.iterations, result, result.iterations + first_steps)
     if init is None:  # an automatic start: on a short arc, three more
         result = _other_basins(result, points.reshape(-1, 3), valid.reshape(-1), run)
     return _finish(result, degenerate, start_time, depth.shape, depth if depth.ndim >= 2 else None)
