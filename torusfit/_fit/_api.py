@@ -180,6 +180,22 @@ def _pixel_sample(valid: np.ndarray, size: int, seed: int = 0) -> tuple[np.ndarr
     return np.concatenate([idx, rng.choice(idx, size - idx.size)]), np.arange(size) < idx.size
 
 
+def _cloud_sample(points, valid, normals=None):
+    """A sample of ``N_NORMALS`` of a point cloud's valid points (all of
+    them in smaller clouds; :func:`_pixel_sample`) with their normals:
+    ``(sample, points, normals, has_normal)``, the points NaN at the
+    sample's repeats. ``normals`` given, or else from the points' nearest
+    neighbours among the whole cloud (:func:`normals_from_points`)."""
+    sample, first = _pixel_sample(valid, min(N_NORMALS, valid.size))
+    if normals is None:
+        nrm, has_normal = normals_from_points(points, at=sample)
+    else:
+        nrm = normals[sample]
+        has_normal = np.all(np.isfinite(nrm), -1)
+    sampled = np.where(first[:, None], points[sample], np.nan).astype(points.dtype)
+    return sample, sampled, nrm.astype(points.dtype), np.asarray(has_normal) & first
+
+
 _normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orient"), FEW_LOOPS)(normals_at_pixels)
 
 
@@ -466,14 +482,12 @@ def fit(
         # fail on small scans).
         nvalid = np.asarray(nvalid) & first
         sampled = np.where(first[:, None], points.reshape(-1, 3)[sample], np.nan)
-    else:
+    elif depth.ndim > 2:
         sample = np.arange(valid.size)
-        if depth.ndim > 2:
-            _, normals, nvalid = normals_from_depth(o, d, depth_nan)
-        else:
-            normals, nvalid = normals_from_points(points)
-            normals = normals.astype(depth.dtype)
+        _, normals, nvalid = normals_from_depth(o, d, depth_nan)
         normals, nvalid, sampled = np.reshape(normals, (-1, 3)), np.reshape(nvalid, -1), points.reshape(-1, 3)
+    else:
+        sample, sampled, normals, nvalid = _cloud_sample(points, valid)
     normals, nvalid = np.asarray(normals), np.asarray(nvalid)
     all_valid = valid
     if remove_planes:
@@ -537,19 +551,16 @@ def fit_points(
     n = int(np.sum(valid))
     if n < MIN_VALID:
         raise ValueError(f"fit_points: only {n} finite points; at least {MIN_VALID} are needed")
-    if normals is None:
-        nrm, nvalid = normals_from_points(pts)
-        nrm, nvalid = nrm.astype(pts.dtype), np.asarray(nvalid) & valid
-    else:
-        nrm = np.asarray(normals, pts.dtype)
-        if nrm.shape != pts.shape:
-            raise ValueError(f"fit_points: normals of shape {nrm.shape} do not match points {pts.shape}")
-        nvalid = valid & np.all(np.isfinite(nrm), -1)
+    if normals is not None:
+        normals = np.asarray(normals, pts.dtype)
+        if normals.shape != pts.shape:
+            raise ValueError(f"fit_points: normals of shape {normals.shape} do not match points {pts.shape}")
+    sample, sampled, nrm, nvalid = _cloud_sample(pts, valid, normals)
     if remove_planes:
-        valid, nvalid = _set_planes_aside(pts, np.asarray(valid), np.arange(valid.size), nrm, nvalid)
+        valid, nvalid = _set_planes_aside(pts, np.asarray(valid), sample, nrm, nvalid)
     key = jax.random.key(0) if key is None else key
     k_init, k_fit = jax.random.split(key)
-    start, degenerate = _start(pts, nrm, nvalid, model, k_init, init)
+    start, degenerate = _start(sampled, nrm, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, pts.dtype), start)
     result = _run_core(
         (np.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale, devices,

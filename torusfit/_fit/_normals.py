@@ -342,6 +342,7 @@ def normals_from_points(
     k: int = 16,
     viewpoint: Float[ArrayLike, "3"] | None = None,
     max_variation: float = 0.2,
+    at: ArrayLike | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals of a flat point cloud by PCA of its k nearest neighbours.
 
@@ -356,28 +357,33 @@ def normals_from_points(
         max_variation: a neighbourhood is a surface patch when its smallest
             covariance eigenvalue is below this fraction of the trace
             (Pauly's "surface variation"; 1/3 is an isotropic blob).
+        at: ``(M,)`` indices of the points to give normals at (their
+            neighbours are sought among all points); default all of them.
 
     Returns:
-        ``(normals, valid)``: ``(N, 3)`` normals (NaN where invalid) and an
-        ``(N,)`` mask: a finite point, a surface-like neighbourhood, and one
-        not much wider than is typical for the cloud (isolated outliers fail).
+        ``(normals, valid)``: ``(N, 3)`` (or ``(M, 3)``) normals (NaN where
+        invalid) and a mask of the same length: a finite point, a
+        surface-like neighbourhood, and one not much wider than is typical
+        for the cloud (isolated outliers fail).
     """
     from scipy.spatial import cKDTree
 
     P0 = np.asarray(points)
     dtype = P0.dtype if np.issubdtype(P0.dtype, np.floating) else np.float64
     P = P0.astype(np.float64)
-    n_pts = P.shape[0]
     finite = np.all(np.isfinite(P), axis=1)
-    normals = np.full((n_pts, 3), np.nan)
-    valid = np.zeros(n_pts, bool)
-    idx = np.flatnonzero(finite)
-    k = int(min(k, len(idx)))
-    if k < 4:
+    at = np.arange(P.shape[0]) if at is None else np.asarray(at)
+    normals = np.full((at.size, 3), np.nan)
+    valid = np.zeros(at.size, bool)
+    cloud = P[finite]
+    k = int(min(k, cloud.shape[0]))
+    idx = np.flatnonzero(finite[at])
+    if k < 4 or idx.size == 0:
         return normals.astype(dtype), valid
-    Q = P[idx]
-    dist, nb = cKDTree(Q).query(Q, k=k)
-    D = Q[nb] - Q[nb].mean(axis=1, keepdims=True)
+    Q = P[at[idx]]
+    dist, nb = cKDTree(cloud).query(Q, k=k)
+    nb = cloud[nb]
+    D = nb - nb.mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", D, D) / k
     lam, vec = np.linalg.eigh(cov)
     n = vec[:, :, 0]
@@ -389,7 +395,7 @@ def normals_from_points(
     else:
         # Height over the tangent plane against the squared tangential
         # distance: a negative slope means the surface bends away from n.
-        rel = Q[nb] - Q[:, None]
+        rel = nb - Q[:, None]
         hgt = np.einsum("nki,ni->nk", rel, n)
         q = np.sum(rel * rel, -1) - hgt * hgt
         hc = hgt - hgt.mean(1, keepdims=True)

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from .._distance import signed_distance
+from .._distance import ellipse_signed_distance
 from .._intersect import _axpy, _components, _dot, first_crossing
 from .._torus import Torus
 
@@ -139,11 +139,37 @@ def depth_residuals(
 
 
 def point_residuals(
-    torus: Torus, points: Float[Array, "N 3"], valid: Bool[Array, " N"]
+    torus: Torus,
+    points: Float[Array, "N 3"] | tuple,
+    valid: Bool[Array, " N"],
+    *,
+    circular: bool = False,
 ) -> Float[Array, " N"]:
-    """Signed geometric distance of each point to the surface; zero where invalid."""
-    p = jnp.where(valid[:, None], points, 0)
-    r = signed_distance(torus, p)
+    """Signed geometric distance of each point to the surface
+    (:func:`torusfit.signed_distance`); zero where invalid. The points may
+    come as x/y/z component arrays, which XLA on CPU runs faster (a fit's
+    residuals and Jacobian on 12k points: 0.24 ms against 4.4 ms on
+    ``(N, 3)`` arrays). ``circular=True`` (``r1 == r2``, the circular
+    model) takes the distance in closed form, ``|(rho - R, y)| - r``,
+    rather than by the point-to-ellipse iteration."""
+    p = tuple(jnp.where(valid, x, 0) for x in _components(points))
+    A, Q = _frame(torus, p, None)
+    y = _dot(Q, A)
+    w = (A[1] * Q[2] - A[2] * Q[1], A[2] * Q[0] - A[0] * Q[2], A[0] * Q[1] - A[1] * Q[0])
+    rho2 = _dot(w, w)  # |A x Q|^2: no cancellation near the axis
+    pos = rho2 > 0
+    u = jnp.where(pos, jnp.sqrt(jnp.where(pos, rho2, 1)), 0) - torus.R
+    if circular:
+        # n . (u, y) - r with the unit direction n held fixed: the distance,
+        # with its exact first derivatives (envelope theorem), finite also
+        # on the tube's centre circle, where any direction will do.
+        su, sy = jax.lax.stop_gradient((u, y))
+        norm = jnp.hypot(su, sy)
+        ok = norm > 0
+        inv = 1 / jnp.where(ok, norm, 1)
+        r = jnp.where(ok, su * inv, 1) * u + jnp.where(ok, sy * inv, 0) * y - torus.r1
+    else:
+        r = ellipse_signed_distance(u, y, torus.r1, torus.r2)
     return jnp.where(valid & jnp.isfinite(r), r, 0)
 
 

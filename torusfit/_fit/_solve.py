@@ -180,14 +180,16 @@ def _solver(name: str, dtype):
     raise ValueError(f"solver must be one of {SOLVERS}, got {name!r}")
 
 
-def _residual_fn(kind: str):
-    return depth_residuals if kind == "depth" else point_residuals
+def _residual_fn(kind: str, elliptical: bool):
+    if kind == "depth":
+        return depth_residuals
+    return functools.partial(point_residuals, circular=not elliptical)
 
 
 def _scaled_residuals(u, args, *, resid, elliptical, loss):
     """The residuals optimistix sees (see :func:`_solve`) at the scaled step ``u``."""
     data, mask, delta, theta0, S, axis0, extent = args
-    dtype = data[-1].dtype
+    dtype = jax.tree.leaves(data)[-1].dtype
     torus = _params.from_theta((theta0 + S * u).astype(dtype), axis0, elliptical)
     return (robust(resid(torus, *data, mask), loss, delta) / extent).astype(u.dtype)
 
@@ -237,7 +239,7 @@ def _solve(theta0, axis0, data, mask, delta, extent, *, kind, elliptical, loss, 
     measurements' coordinates). Both are then dimensionless, so one
     ``atol`` means the same in metres or millimetres, and the residual
     criterion sits above float32's rounding of the depth."""
-    resid = _residual_fn(kind)
+    resid = _residual_fn(kind, elliptical)
     dtype = theta0.dtype
     # optimistix makes its damping and step-size scalars with jnp.array(1.0),
     # which is float64 under x64: keep the parameter vector in that default
@@ -320,10 +322,13 @@ def fit_core(
     elliptical = model == "elliptical"
     dtype = init.center.dtype
     n_valid = jnp.sum(valid)
-    resid = _residual_fn(kind)
+    resid = _residual_fn(kind, elliptical)
     first = data[0][jnp.argmax(valid)]  # a ray origin (or point) of the first measurement
-    if kind == "depth":  # split the rays into components once, not in every step
+    # Split the rays (points) into x/y/z components once, not in every step.
+    if kind == "depth":
         data = (_components(data[0]), _components(data[1]), data[2])
+    else:
+        data = (_components(data[0]),)
 
     def robust_sigma(torus, r, mask):
         """MAD scale of the residuals ``r`` over ``mask``, floored at 1e-7 of the size."""
