@@ -371,3 +371,47 @@ def test_gradients_finite_at_special_points(dtype, r2):
     jac = jax.jacfwd(signed_distance)(t, pts)
     for leaf in jax.tree_util.tree_leaves(jac):
         assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+# --------------------------------------------------------------------------- the point fit's residuals
+
+
+@pytest.mark.parametrize("circular", [True, False])
+def test_point_fit_residuals_match_the_references(circular):
+    # fit_points' residuals take the points as x/y/z components and, for the
+    # circular model, the distance in closed form: the same references.
+    from torusfit._fit._residuals import point_residuals
+
+    rng = np.random.default_rng(11)
+    center, axis, R, r1, r2 = random_torus(rng, elliptical=not circular)
+    if circular:
+        r2 = r1
+    size = R + max(r1, r2)
+    pts = center + rng.normal(size=(40, 3)) * size * rng.choice([0.2, 0.7, 1.5], size=(40, 1))
+    valid = np.arange(40) % 7 != 3
+    pts[~valid] = np.nan  # never reach the result
+    t = Torus(center, axis, R, r1, r2)
+    got = np.asarray(point_residuals(t, tuple(jnp.asarray(pts.T)), jnp.asarray(valid), circular=circular))
+    ref = brute_force_3d(center, axis, R, r1, r2, pts[valid])
+    np.testing.assert_array_equal(got[~valid], 0)
+    np.testing.assert_allclose(got[valid], ref, rtol=0, atol=1e-9 * size)
+
+    # Derivatives with respect to every field: float64 central differences,
+    # and finite on the tube's centre circle and on the axis.
+    x0 = np.concatenate([center, axis / np.linalg.norm(axis), [R, r1, r2]])
+
+    def f(x, p):
+        tx = torus_from_vector(x)
+        if circular:
+            tx = Torus(tx.center, tx.axis, tx.R, tx.r1, tx.r1)
+        return point_residuals(tx, tuple(p.T), jnp.ones(p.shape[0], bool), circular=circular)
+
+    p = jnp.asarray(pts[valid][:12])
+    J = np.asarray(jax.jacfwd(f)(x0, p))
+    h = 1e-6 * R
+    Jfd = np.stack([(np.asarray(f(x0 + h * e, p)) - np.asarray(f(x0 - h * e, p))) / (2 * h) for e in np.eye(9)], 1)
+    np.testing.assert_allclose(J, Jfd, atol=1e-7)
+    a = axis / np.linalg.norm(axis)
+    e1 = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+    special = jnp.asarray(np.stack([center + R * e1 / np.linalg.norm(e1), center, center + r2 * a]))
+    assert np.all(np.isfinite(np.asarray(jax.jacfwd(f)(x0, special))))

@@ -260,6 +260,13 @@ def test_normals_from_points():
     assert np.all(cos > 0.99)  # and outward (convex) without a viewpoint
     N2, _ = normals_from_points(X, viewpoint=[1.0, 2, 3])
     assert np.all(np.sum(N2[V & good] * truth[V & good], -1) < -0.99)
+    # At a sample (fit_points' start), with neighbours from the whole cloud.
+    at = rng.choice(len(X), 500, replace=False)
+    N3, V3 = normals_from_points(X, at=at)
+    assert N3.shape == (500, 3) and V3.shape == (500,)
+    both = V3 & V[at]
+    assert np.mean(V3 == V[at]) > 0.98 and not V3[at == 30].any()
+    np.testing.assert_allclose(N3[both], N[at][both], atol=1e-12)
 
 
 # --------------------------------------------------------------------------- the start
