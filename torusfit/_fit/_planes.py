@@ -162,9 +162,10 @@ def plane_pixels(points, valid, sample, normals, has_normal, *, ranges=None, ima
         planes set aside as ``(normal, offset, n_pixels)``.
     """
     valid = np.asarray(valid, bool)
-    Pf = np.where(valid[..., None], np.asarray(points, np.float64), 0.0).reshape(-1, 3)
+    points = np.asarray(points).reshape(-1, 3)
     vf = valid.reshape(-1)
     S = np.asarray(sample, np.int64).reshape(-1)
+    Pf = None  # every point in float64, made once a plane passes the sample's test
     Ns = np.asarray(normals, np.float64).reshape(-1, 3)
     hs = np.asarray(has_normal, bool).reshape(-1) & vf[S] & np.all(np.isfinite(Ns), -1)
     Ns = np.where(hs[:, None], Ns, 0.0)
@@ -179,10 +180,17 @@ def plane_pixels(points, valid, sample, normals, has_normal, *, ranges=None, ima
         if np.sum(left) < MIN_REMAINING or cand.size == 0:
             break
         pick = rng.choice(cand, min(N_SAMPLE, cand.size), replace=False)
-        best = _best_plane(Pf[S[pick]], Ns[pick], hs[pick], None if rf is None else rf[S[pick]], rng)
+        Ps, rs = points[S[pick]].astype(np.float64), None if rf is None else rf[S[pick]]
+        best = _best_plane(Ps, Ns[pick], hs[pick], rs, rng)
         if best is None:
             break
         n, c, tol = best
+        # A plane holding under half the size limit in the sample is not
+        # measured on every point (the scans without a plane, most of them).
+        if np.sum(np.abs(Ps @ n - c) <= tol(rs)) < 0.5 * MIN_FRACTION * pick.size:
+            break
+        if Pf is None:
+            Pf = np.where(vf[:, None], points.astype(np.float64), 0.0)
         on = left & (np.abs(Pf @ n - c) <= tol(rf))
         if image and valid.ndim >= 2:
             on_img, left_img = on.reshape(valid.shape), left.reshape(valid.shape)
