@@ -120,6 +120,7 @@ class NoiseFloorTrustRegion(optx.AbstractSearch):
     norm: Callable
     eps: float
     settle: float = 0.0
+    settle_accepted: bool = False
     inner: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
 
     def init(self, y, f_info_struct):
@@ -142,7 +143,7 @@ class NoiseFloorTrustRegion(optx.AbstractSearch):
         noise = self.eps * r.size**0.5 * loss
         floor = ~accept & ~first_step & (jnp.abs(actual) <= noise) & (jnp.abs(predicted) <= noise)
         n = jnp.maximum(jnp.sum(r != 0), 1)
-        settled = ~accept & ~first_step & (jnp.sum(j_dy * j_dy) * n <= self.settle**2 * 2 * loss)
+        settled = (~accept | self.settle_accepted) & ~first_step & (jnp.sum(j_dy * j_dy) * n <= self.settle**2 * 2 * loss)
         return step_size, accept | small | floor, result, _FloorState(inner, floor | settled)
 
 
@@ -164,7 +165,7 @@ _LevenbergMarquardt = _ends_at_floor(optx.LevenbergMarquardt)
 _Dogleg = _ends_at_floor(optx.Dogleg)
 
 
-def _solver(name: str, dtype):
+def _solver(name: str, dtype, settle_accepted: bool = False):
     # The Cauchy test on the RMS, not the largest, change: a few grazing
     # rays, whose depth moves 1/cos(incidence) times faster, and rays that
     # switch between crossings kept float32 solves stepping at rounding noise
@@ -172,7 +173,8 @@ def _solver(name: str, dtype):
     rtol, atol = _tolerances(dtype)
     trust_region = {"levenberg-marquardt": _LevenbergMarquardt, "dogleg": _Dogleg}
     if name in trust_region:
-        search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm, float(jnp.finfo(dtype).eps), _settle(dtype))
+        search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm, float(jnp.finfo(dtype).eps), _settle(dtype),
+                                       settle_accepted)
         solver = trust_region[name](rtol=rtol, atol=atol, norm=optx.rms_norm)
         return eqx.tree_at(lambda s: s.search, solver, search)
     if name == "gauss-newton":
@@ -230,7 +232,8 @@ def _zero_tangent(x):
     return np.zeros(jnp.shape(x), jax.dtypes.float0)
 
 
-def _solve(theta0, axis0, data, mask, delta, extent, *, kind, elliptical, loss, solver, backend, max_steps):
+def _solve(theta0, axis0, data, mask, delta, extent, *, kind, elliptical, loss, solver, backend, max_steps,
+           settle_accepted=False):
     """One robust least-squares solve; returns ``(theta, status, steps)``.
 
     optimistix sees a scaled problem: the step ``u = (theta - theta0) / S``
@@ -264,7 +267,7 @@ def _solve(theta0, axis0, data, mask, delta, extent, *, kind, elliptical, loss, 
         status = jnp.where(ok, optx.RESULTS.successful._value, optx.RESULTS.max_steps_reached._value)
         return (theta0 + S * u).astype(dtype), status, steps
     sol = optx.least_squares(
-        fn, _solver(solver, dtype), u0, args, max_steps=max_steps, throw=False
+        fn, _solver(solver, dtype, settle_accepted), u0, args, max_steps=max_steps, throw=False
     )
     return (theta0 + S * sol.value).astype(dtype), sol.result._value, sol.stats["num_steps"]
 
@@ -351,7 +354,7 @@ def fit_core(
     # strided subset of them (coarse to fine: it takes most of the steps,
     # the second starts near the answer); else both run on all of them in
     # one loop (traced and compiled once).
-    def one_pass(i, carry, data=data, valid=valid):
+    def one_pass(i, carry, data=data, valid=valid, polish=False):
         current, _, steps = carry
         # With a robust loss the second pass drops gross outliers (beyond
         # REJECT robust standard deviations of the first pass's solution):
@@ -365,7 +368,7 @@ def fit_core(
         extent = current.R + current.r1 + jnp.linalg.norm(current.center - first)
         theta, status, k = solve(
             _params.to_theta(current, elliptical), current.axis, data, mask, delta,
-            jax.lax.stop_gradient(extent),
+            jax.lax.stop_gradient(extent), settle_accepted=polish,
         )
         new = _params.from_theta(theta, current.axis, elliptical)
         return new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32)
@@ -376,7 +379,11 @@ def fit_core(
     if n > coarse:
         sub = jnp.arange(coarse) * (n // coarse)
         carry = one_pass(0, carry, jax.tree_util.tree_map(lambda x: x[sub], data), valid[sub])
-        torus, status, steps = one_pass(1, carry)
+        # The fine pass starts within a few standard errors of its optimum,
+        # where the robust Gauss-Newton steps converge linearly (each ~1/4
+        # of the last): it also ends on an accepted step below the settle
+        # size (what is left is ~1/4 of that).
+        torus, status, steps = one_pass(1, carry, polish=True)
     else:
         torus, status, steps = jax.lax.fori_loop(0, 2, one_pass, carry)
     torus = _canonical_sign(torus, first if kind == "depth" else None)
