@@ -111,18 +111,22 @@ def test_fit_through_an_occluding_board():
 
 def test_a_flat_tubes_top_taken_for_a_plane_is_fitted_after_all():
     # The benchmark's elliptical scan 8 (r2/r1 = 0.68, seen from above at
-    # 0.6 m): the tube's flat top passes the plane tests (41% of the
-    # returns). The torus fitted to the rest explains those returns, so the
-    # fit is repeated with them; before, it used 58% of the returns and
-    # missed the truth-started fit's optimum by up to 6 Cramer-Rao sigmas.
+    # 0.6 m), here at 120x90 in float32 (compiling a third of the time of
+    # 160x120 in float64): the tube's flat top passes the plane tests
+    # (41% of the returns). The torus fitted to the rest explains those
+    # returns, so the fit is repeated with them; without that it used 59%
+    # of the returns (and at 160x120 missed the truth-started fit's optimum
+    # by up to 6 Cramer-Rao sigmas).
     from torusfit._bench.fit import crb, make_case, param_errors
 
-    case = make_case("elliptical", 8)
+    case = make_case("elliptical", 8, resolution=(120, 90))
     mask, _, torus_px, _ = _mask(case.scan)
     assert np.sum(mask & torus_px) > 0.3 * np.sum(torus_px)  # the case this test is about
-    res = torusfit.fit_scan(case.scan, model="elliptical")
+    o, d = case.scan.rays()
+    depth = np.asarray(case.scan.depth, np.float32)
+    res = torusfit.fit(np.asarray(o, np.float32), np.asarray(d, np.float32), depth, model="elliptical")
     assert bool(res.converged), res.message
-    valid = np.isfinite(np.asarray(case.scan.depth))
+    valid = np.isfinite(depth)
     assert np.sum(np.asarray(res.inliers) & valid) > 0.95 * np.sum(valid)
     cov, _ = crb(case, True)
     z = param_errors(res.torus, case.scan.truth, True) / np.sqrt(np.diag(cov))
