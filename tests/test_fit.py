@@ -35,6 +35,8 @@ def _errors(result, truth):
 
 # Tests fitting 80x60 float32 scans padded to fit()'s 4096-ray program run on
 # one xdist worker, which compiles that program once (pyproject: loadgroup).
+# (The elliptical seed-4 scan pads to 1024: its tube's flat top is set aside
+# as a plane, and both its fits have at most 1024 returns.)
 SHARED_F32 = pytest.mark.xdist_group("float32-80x60")
 
 
