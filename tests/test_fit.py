@@ -110,6 +110,9 @@ def test_bad_input_raises_before_tracing():
         torusfit.fit(o, d, np.ones((20, 30)), init="torus")
     with pytest.raises(ValueError, match="points"):
         torusfit.fit_points(np.zeros((100, 2)))
+    cloud = np.random.default_rng(0).normal(size=(200, 3))
+    with pytest.raises(ValueError, match="normals are finite"):
+        torusfit.fit_points(cloud, normals=np.full((200, 3), np.nan))
     with pytest.raises(ValueError, match="coarse"):
         torusfit.fit_core((jnp.zeros((60, 3)), jnp.ones((60, 3)), jnp.ones(60)), jnp.ones(60, bool),
                           Torus.circular([0.0, 0, 0], [0, 0, 1.0], 1.0, 0.2), jax.random.key(0), coarse=0)

@@ -546,6 +546,11 @@ def fit_points(
     Returns:
         A :class:`FitResult`; the axis sign is the one whose largest
         component is positive (there is no camera to face).
+
+    Raises:
+        ValueError: points not ``(N, 3)``, fewer than 50 finite points,
+            ``normals`` of another shape, or (without ``init``) fewer than
+            50 finite normals at finite points; bad options.
     """
     start_time = time.perf_counter()
     _check_options(model, loss, solver, backend, max_steps, remove_planes)
@@ -560,6 +565,12 @@ def fit_points(
         normals = np.asarray(normals, pts.dtype)
         if normals.shape != pts.shape:
             raise ValueError(f"fit_points: normals of shape {normals.shape} do not match points {pts.shape}")
+        n_normals = int(np.sum(valid & _finite3(normals)))
+        if init is None and n_normals < MIN_VALID:
+            raise ValueError(
+                f"fit_points: only {n_normals} of the given normals are finite at finite points; the automatic "
+                f"start needs at least {MIN_VALID} (pass normals=None to estimate them, or an init)"
+            )
     sample, sampled, nrm, nvalid = _cloud_sample(pts, valid, normals)
     if remove_planes:
         valid, nvalid = _set_planes_aside(pts, np.asarray(valid), sample, nrm, nvalid)
