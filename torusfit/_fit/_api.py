@@ -196,7 +196,7 @@ def _cloud_sample(points, valid, normals=None):
         nrm, has_normal = normals_from_points(points, at=sample)
     else:
         nrm = normals[sample]
-        has_normal = np.all(np.isfinite(nrm), -1)
+        has_normal = _finite3(nrm)
     sampled = np.where(first[:, None], points[sample], np.nan).astype(points.dtype)
     return sample, sampled, nrm.astype(points.dtype), np.asarray(has_normal) & first
 

@@ -24,6 +24,7 @@ from jaxtyping import Array, Bool, Float
 from .._distance import ellipse_signed_distance
 from .._intersect import _axpy, _components, _dot, first_crossing
 from .._torus import Torus
+from ._normals import _cross
 
 LOSSES = ("huber", "cauchy", "linear")
 
@@ -155,7 +156,7 @@ def point_residuals(
     p = tuple(jnp.where(valid, x, 0) for x in _components(points))
     A, Q = _frame(torus, p, None)
     y = _dot(Q, A)
-    w = (A[1] * Q[2] - A[2] * Q[1], A[2] * Q[0] - A[0] * Q[2], A[0] * Q[1] - A[1] * Q[0])
+    w = _cross(A, Q)
     rho2 = _dot(w, w)  # |A x Q|^2: no cancellation near the axis
     pos = rho2 > 0
     u = jnp.where(pos, jnp.sqrt(jnp.where(pos, rho2, 1)), 0) - torus.R

@@ -112,7 +112,9 @@ class NoiseFloorTrustRegion(optx.AbstractSearch):
     Accepted steps, however small, go on: a creep that lowers the loss
     reaches the minimum that the short-arc refits compare (ending on small
     accepted steps too left one of them 3 standard errors short of it,
-    flagged as another minimum).
+    flagged as another minimum). With ``settle_accepted`` (the fine pass
+    after a coarse one, which starts near its optimum) an accepted step
+    below ``settle`` also ends the solve, after it is taken.
     """
 
     rtol: float
@@ -354,7 +356,7 @@ def fit_core(
     # strided subset of them (coarse to fine: it takes most of the steps,
     # the second starts near the answer); else both run on all of them in
     # one loop (traced and compiled once).
-    def one_pass(i, carry, data=data, valid=valid, polish=False):
+    def one_pass(i, carry, data=data, valid=valid, settle_accepted=False):
         current, _, steps = carry
         # With a robust loss the second pass drops gross outliers (beyond
         # REJECT robust standard deviations of the first pass's solution):
@@ -368,7 +370,7 @@ def fit_core(
         extent = current.R + current.r1 + jnp.linalg.norm(current.center - first)
         theta, status, k = solve(
             _params.to_theta(current, elliptical), current.axis, data, mask, delta,
-            jax.lax.stop_gradient(extent), settle_accepted=polish,
+            jax.lax.stop_gradient(extent), settle_accepted=settle_accepted,
         )
         new = _params.from_theta(theta, current.axis, elliptical)
         return new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32)
@@ -383,7 +385,7 @@ def fit_core(
         # where the robust Gauss-Newton steps converge linearly (each ~1/4
         # of the last): it also ends on an accepted step below the settle
         # size (what is left is ~1/4 of that).
-        torus, status, steps = one_pass(1, carry, polish=True)
+        torus, status, steps = one_pass(1, carry, settle_accepted=True)
     else:
         torus, status, steps = jax.lax.fori_loop(0, 2, one_pass, carry)
     torus = _canonical_sign(torus, first if kind == "depth" else None)
