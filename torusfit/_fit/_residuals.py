@@ -2,17 +2,34 @@
 
 The measurement model of a depth sensor is depth along the ray, so the depth
 residual is ``t_model(ray) - t_measured`` through :func:`torusfit.intersect`
-and its implicit derivatives. A ray that misses the current model gets the
-smooth continuation ``(t_closest - t_measured) + gap / |d|``: ``t_closest``
-is where the ray comes closest to the surface (the minimum of the implicit
-function along it) and ``gap`` the signed distance from there to the surface;
-at tangency ``gap = 0`` and ``t_closest = t_hit``, so the two pieces join and
-early iterates keep their data. The model depth is that of the model's first
-crossing beyond one tube radius in front of the measured point, not the first
-crossing of all: a full-torus model of a torus segment then is not shadowed
-by its own missing part, and the inner wall seen through a cut end (where the
-ray leaves the model's solid) is explained. No NaN reaches the solver:
-invalid rays and degenerate lanes give a zero residual with zero derivatives.
+and its implicit derivatives. A ray that misses the current model gets a
+continuation ``(t_closest - t_measured) + c``: ``t_closest`` is where the ray
+comes closest to the surface (the minimum of the normalised implicit function
+``q`` along it) and ``c >= 0`` vanishes at tangency, where ``t_closest =
+t_hit``, so the two pieces join and early iterates keep their data.
+
+- Where the measured point lies before ``t_closest``, ``c`` is the mirror
+  image of the hit's half chord: a hit enters at ``t_closest - sqrt(2 (1 -
+  q_min) / q'')``, a miss scores ``t_closest + sqrt(2 (q_min - 1) / q'')``
+  (or the gap, if larger), so coming out to the ray from outside lowers the
+  residual as steeply as going in does. With the radial gap alone, a ray
+  grazing a flat-topped tube scored the same however close the model came
+  (``t_closest`` slides away along the ray as the gap closes): its pull
+  vanished, and fits of elliptical scans stopped in a false minimum up to 2
+  Cramer-Rao sigmas from the optimum, one such ray left missing.
+- Where it lies beyond ``t_closest`` (the model bulges in front of the
+  measured point), ``c`` is the radial ``gap / |d|`` from there to the
+  surface: the model should recede, and the chord, rising much faster than
+  the gap, made elbow-segment fits settle at a miss that zeroes it.
+
+The two meet where ``t_closest`` passes the measured depth (a step of at
+most the chord there, on missing rays only). The model depth is that of the
+model's first crossing beyond one tube radius in front of the measured
+point, not the first crossing of all: a full-torus model of a torus segment
+then is not shadowed by its own missing part, and the inner wall seen
+through a cut end (where the ray leaves the model's solid) is explained. No
+NaN reaches the solver: invalid rays and degenerate lanes give a zero
+residual with zero derivatives.
 """
 
 from __future__ import annotations
@@ -39,10 +56,10 @@ def _frame(torus: Torus, o, d):
 
 def _radial_gap(torus: Torus, A, P):
     """Distance from ``P`` (relative to the centre, components) to the surface
-    along the meridian ray from the tube's centre circle:
-    ``|(rho - R, y)| (1 - 1 / sqrt(q))``, ``q`` the normalised implicit value.
-    Exact for circular sections, a close and cheap stand-in for elliptical
-    ones; zero exactly on the surface."""
+    along the meridian ray from the tube's centre circle,
+    ``|(rho - R, y)| (1 - 1 / sqrt(q))``, and ``q = (rho - R)^2 / r1^2 + y^2 /
+    r2^2`` there. The distance is exact for circular sections, a close and
+    cheap stand-in for elliptical ones, and zero exactly on the surface."""
     y = _dot(P, A)
     Dp = _axpy(-y, A, P)
     rho2 = _dot(Dp, Dp)
@@ -52,7 +69,16 @@ def _radial_gap(torus: Torus, A, P):
     pos = n2 > 0
     n = jnp.sqrt(jnp.where(pos, n2, 1))
     q = (a / torus.r1) ** 2 + (b / torus.r2) ** 2
-    return jnp.where(pos, n * (1 - jax.lax.rsqrt(jnp.where(pos, q, 1))), -torus.r1)
+    return jnp.where(pos, n * (1 - jax.lax.rsqrt(jnp.where(pos, q, 1))), -torus.r1), q
+
+
+def _half_chord(q, q2):
+    """``sqrt(2 (q - 1) / q'')``: at a miss's closest approach (``q > 1``, a
+    minimum with ``q'' > 0``) how far along the ray the model's entry would
+    lie before it, mirrored; 0 elsewhere."""
+    x = 2 * (q - 1) / jnp.where(q2 > 0, q2, 1)
+    ok = (q2 > 0) & (x > 0)
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1)), 0)
 
 
 def _q_slope(torus: Torus, A, Q, d, t, inv_dn):
@@ -85,8 +111,9 @@ def _newton_step(q1, q2, size):
 
 def _closest_approach(torus: Torus, o, d, t0, inv_dn, n_steps: int = 3):
     """``t`` of the minimum of ``q`` along the ray near ``t0``: Newton on
-    ``q'``, steps limited to the torus size; also returns the unit axis and
-    the point there relative to the centre (components).
+    ``q'``, steps limited to the torus size; also returns the unit axis, the
+    point there relative to the centre (components) and ``q''`` (held fixed
+    under differentiation).
 
     The iterations run without derivatives; one last step, differentiated
     with ``q''`` held fixed, carries them: at the stationary point that is
@@ -100,8 +127,9 @@ def _closest_approach(torus: Torus, o, d, t0, inv_dn, n_steps: int = 3):
         t = t + _newton_step(*_q_slope(frozen, A0, Q0, d0, t, inv_dn))
     A, Q = _frame(torus, o, d)
     q1, q2, size = _q_slope(torus, A, Q, d, t, inv_dn)
-    t = t + _newton_step(q1, jax.lax.stop_gradient(q2), jax.lax.stop_gradient(size))
-    return t, A, _axpy(t, d, Q)
+    q2 = jax.lax.stop_gradient(q2)
+    t = t + _newton_step(q1, q2, jax.lax.stop_gradient(size))
+    return t, A, _axpy(t, d, Q), q2
 
 
 def depth_residuals(
@@ -132,9 +160,13 @@ def depth_residuals(
     t_hit = first_crossing(torus, o, d, t_min=t_min)
     hit = jnp.isfinite(t_hit)
     hit_res = jnp.where(hit, t_hit, t_safe) - t_safe
-    t_c, A, P_c = _closest_approach(torus, o, d, t_safe, inv_dn)
-    gap = _radial_gap(torus, A, P_c) * inv_dn
-    miss_res = (t_c - t_safe) + gap
+    t_c, A, P_c, q2 = _closest_approach(torus, o, d, t_safe, inv_dn)
+    gap, q = _radial_gap(torus, A, P_c)
+    gap = gap * inv_dn
+    # The mirrored half chord where the measured point lies before the
+    # closest approach, the radial gap beyond it (see the module docstring).
+    ahead = t_c >= t_safe
+    miss_res = (t_c - t_safe) + jnp.where(ahead, jnp.maximum(_half_chord(q, q2), gap), gap)
     r = jnp.where(hit, hit_res, miss_res)
     return jnp.where(valid & jnp.isfinite(r), r, 0)
 
