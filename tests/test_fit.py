@@ -87,6 +87,33 @@ def test_not_a_torus_is_not_a_confident_fit():
     assert res.message
 
 
+# Elliptical float32 fits at 120x90 (padded to 4096 rays), which compile once
+# on one xdist worker; test_planes' flat-top test is in this group too.
+ELLIPTICAL_120x90 = pytest.mark.xdist_group("float32-elliptical-120x90")
+
+
+@ELLIPTICAL_120x90
+@pytest.mark.parametrize("seed", [9, 24])
+def test_an_elliptical_fit_without_a_start_reaches_the_truth_started_optimum(seed):
+    # The benchmark's elliptical scans at 120x90: a ray grazing the flat top
+    # of the tube, left missing by the fit, used to hold it in a false
+    # minimum 1.3 (seed 9) and 1.7 (seed 24) Cramer-Rao sigmas from the
+    # fit started at the truth (the continuation of missing rays had no pull
+    # there; see torusfit._fit._residuals). Now the two agree.
+    from torusfit._bench.fit import _full, crb, param_errors
+
+    case = make_case("elliptical", seed, resolution=(120, 90))
+    o, d = (np.asarray(x, np.float32) for x in case.scan.rays())
+    depth = np.asarray(case.scan.depth, np.float32)
+    auto = torusfit.fit(o, d, depth, model="elliptical")
+    started = torusfit.fit(o, d, depth, model="elliptical", init=_full(case.scan.truth))
+    assert bool(auto.converged) and bool(started.converged)
+    cov, _ = crb(case, True)
+    truth = case.scan.truth
+    dz = (param_errors(auto.torus, truth, True) - param_errors(started.torus, truth, True)) / np.sqrt(np.diag(cov))
+    assert np.all(np.abs(dz) < 0.3), dz
+
+
 def test_bad_input_raises_before_tracing():
     o = np.zeros((20, 30, 3))
     d = np.ones((20, 30, 3))

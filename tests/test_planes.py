@@ -109,6 +109,7 @@ def test_fit_through_an_occluding_board():
     assert np.sum(inl & (label == 0)) > 0.8 * np.sum(np.isfinite(depth) & (label == 0))
 
 
+@pytest.mark.xdist_group("float32-elliptical-120x90")  # shares its program with test_fit's
 def test_a_flat_tubes_top_taken_for_a_plane_is_fitted_after_all():
     # The benchmark's elliptical scan 8 (r2/r1 = 0.68, seen from above at
     # 0.6 m), here at 120x90 in float32 (compiling a third of the time of

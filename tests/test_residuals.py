@@ -1,0 +1,79 @@
+"""The depth residual of rays that miss the model (its continuation), against
+a reference computed independently here: the ray's closest approach to the
+tube by dense sampling in float64 NumPy, the half chord from the sampled
+curvature there, the gap from the exact distance to a circular tube."""
+
+import numpy as np
+import pytest
+import jax.numpy as jnp
+
+import torusfit
+from torusfit._fit._residuals import depth_residuals
+
+R, r = 1.0, 0.3
+TORUS = torusfit.Torus.circular([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], R, r)
+# Rays along +x at height y above the equatorial plane, seen past the tube's
+# top at the far side (x from -3): they graze the top at y = r and miss above it.
+X0 = -3.0
+
+
+def _rays(heights):
+    o = np.stack([np.full_like(heights, X0), np.zeros_like(heights), heights], -1)
+    d = np.tile([1.0, 0.0, 0.0], (heights.size, 1))
+    return o, d
+
+
+def _reference(height, depth):
+    """The continuation from first principles: ``t_c`` minimises
+    ``q = ((rho - R)^2 + y^2) / r^2`` along the ray (dense samples near the
+    far tube, then a parabola through the best three); the half chord is
+    ``sqrt(2 (q_min - 1) / q'')``; the gap is ``|(rho - R, y)| - r``."""
+    t = np.linspace(-X0 + 0.2, -X0 + 2.0, 200001)  # around the tube at x = +1
+    rho = np.abs(X0 + t)
+    q = ((rho - R) ** 2 + height**2) / r**2
+    i = int(np.argmin(q))
+    h = t[1] - t[0]
+    q2 = (q[i + 1] - 2 * q[i] + q[i - 1]) / h**2
+    t_c = t[i] - h * (q[i + 1] - q[i - 1]) / (2 * h * h * q2)
+    rho_c = abs(X0 + t_c)
+    q_min = ((rho_c - R) ** 2 + height**2) / r**2
+    gap = np.hypot(rho_c - R, height) - r
+    chord = np.sqrt(2 * (q_min - 1) / q2)
+    e = t_c - depth
+    return e + (max(chord, gap) if e >= 0 else gap)
+
+
+def _residuals(heights, depth):
+    o, d = _rays(heights)
+    z = np.full(heights.shape, depth)
+    return np.asarray(depth_residuals(TORUS, jnp.asarray(o), jnp.asarray(d), jnp.asarray(z),
+                                      jnp.ones(heights.shape, bool)))
+
+
+@pytest.mark.parametrize("offset", [-0.02, 0.02])
+def test_a_missing_ray_scores_the_reference_continuation(offset):
+    # The measured point before (offset < 0: the model has to come out to the
+    # ray) or beyond (offset > 0: it has to recede) the closest approach,
+    # which is at t = 4 (the tube's top at x = +1).
+    depth = 4.0 + offset
+    heights = r + np.array([1e-4, 1e-3, 1e-2, 0.05])
+    got = _residuals(heights, depth)
+    want = np.array([_reference(h, depth) for h in heights])
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+
+
+def test_the_continuation_pulls_a_ray_measured_in_front_towards_the_surface():
+    # A grazing ray's measured point 0.02 before the tube's top: the residual
+    # falls all the way as the ray comes down to the top and then into the
+    # tube (the hits), and joins the hits at tangency.
+    depth = 3.98
+    heights = r + np.array([0.05, 0.02, 1e-2, 1e-3, 1e-4, 1e-6, -1e-6, -1e-4, -1e-3, -1e-2])
+    res = _residuals(heights, depth)
+    assert np.all(np.diff(res) < 0), res
+    # At tangency both sides tend to t_c - depth = 0.02, as the square root
+    # of the distance from it on either side.
+    assert abs(res[5] - 0.02) < 1e-2 and abs(res[6] - 0.02) < 1e-2
+    assert abs(res[5] - res[6]) < 10 * np.sqrt(2e-6)
+    # With the radial gap alone the miss side rises as the gap, 0.05 over
+    # these heights; the half chord rises 3.6 times as much.
+    assert res[0] - res[5] > 3 * 0.05
