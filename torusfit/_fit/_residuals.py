@@ -139,7 +139,7 @@ def depth_residuals(
     depth: Float[Array, " N"],
     valid: Bool[Array, " N"],
 ) -> Float[Array, " N"]:
-    """``t_model - depth`` per ray, continued smoothly across misses (see the
+    """``t_model - depth`` per ray, continued across misses (see the
     module docstring); zero where ``valid`` is False. The rays may come as
     x/y/z component arrays (``torusfit._intersect._components``), which XLA on CPU
     runs faster."""
