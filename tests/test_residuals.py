@@ -77,3 +77,19 @@ def test_the_continuation_pulls_a_ray_measured_in_front_towards_the_surface():
     # With the radial gap alone the miss side rises as the gap, 0.05 over
     # these heights; the half chord rises 3.6 times as much.
     assert res[0] - res[5] > 3 * 0.05
+
+
+def test_the_continuation_is_continuous_where_the_closest_approach_passes_the_measured_point():
+    # A ray 0.01 above the tube's top (closest approach at t = 4), its
+    # measured depth swept across t = 4: the half chord (0.08) before it
+    # passes to the gap (0.01) over the first 1% of a tube radius beyond it,
+    # rather than jumping by 0.07.
+    depths = 4.0 + np.linspace(-0.006, 0.006, 241)  # steps of 5e-5
+    heights = np.full(depths.shape, r + 0.01)
+    o, d = _rays(heights)
+    res = np.asarray(depth_residuals(TORUS, jnp.asarray(o), jnp.asarray(d), jnp.asarray(depths),
+                                     jnp.ones(depths.shape, bool)))
+    assert np.max(np.abs(np.diff(res))) < 0.01
+    assert np.all(np.diff(res) < 0)  # a deeper measurement, a smaller residual
+    np.testing.assert_allclose(res[[0, -1]], [_reference(heights[0], depths[0]), _reference(heights[-1], depths[-1])],
+                               rtol=1e-6)

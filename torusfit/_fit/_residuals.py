@@ -22,13 +22,17 @@ t_hit``, so the two pieces join and early iterates keep their data.
   surface: the model should recede, and the chord, rising much faster than
   the gap, made elbow-segment fits settle at a miss that zeroes it.
 
-The two meet where ``t_closest`` passes the measured depth (a step of at
-most the chord there, on missing rays only). The model depth is that of the
-model's first crossing beyond one tube radius in front of the measured
-point, not the first crossing of all: a full-torus model of a torus segment
-then is not shadowed by its own missing part, and the inner wall seen
-through a cut end (where the ray leaves the model's solid) is explained. No
-NaN reaches the solver: invalid rays and degenerate lanes give a zero
+Between the two, over the first ``CHORD_BLEND`` (1%) of a tube radius
+beyond ``t_closest``, the continuation passes linearly from one to the
+other, so it is continuous everywhere (a switch at ``t_closest`` did as
+well on the benchmark; a blend before it, taking part of the chord's pull
+from the rays that need it, let some fits stop short again).
+
+The model depth is that of the model's first crossing beyond one tube
+radius in front of the measured point, not the first crossing of all: a
+full-torus model of a torus segment then is not shadowed by its own missing
+part, and the inner wall seen through a cut end (where the ray leaves the
+model's solid) is explained. No NaN reaches the solver: invalid rays and degenerate lanes give a zero
 residual with zero derivatives.
 """
 
@@ -44,6 +48,10 @@ from .._torus import Torus
 from ._normals import _cross
 
 LOSSES = ("huber", "cauchy", "linear")
+# Where a missing ray's measured point lies beyond its closest approach by
+# less than this many tube radii, its continuation moves from the half chord
+# to the radial gap (see the module docstring).
+CHORD_BLEND = 0.01
 
 
 def _frame(torus: Torus, o, d):
@@ -164,9 +172,11 @@ def depth_residuals(
     gap, q = _radial_gap(torus, A, P_c)
     gap = gap * inv_dn
     # The mirrored half chord where the measured point lies before the
-    # closest approach, the radial gap beyond it (see the module docstring).
-    ahead = t_c >= t_safe
-    miss_res = (t_c - t_safe) + jnp.where(ahead, jnp.maximum(_half_chord(q, q2), gap), gap)
+    # closest approach, the radial gap beyond it, and between the two over
+    # CHORD_BLEND tube radii beyond it (see the module docstring).
+    e = t_c - t_safe
+    share = jnp.clip(1 + e / (CHORD_BLEND * tube), 0, 1)
+    miss_res = e + gap + jnp.maximum(_half_chord(q, q2) - gap, 0) * share
     r = jnp.where(hit, hit_res, miss_res)
     return jnp.where(valid & jnp.isfinite(r), r, 0)
 
