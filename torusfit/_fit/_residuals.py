@@ -32,8 +32,8 @@ The model depth is that of the model's first crossing beyond one tube
 radius in front of the measured point, not the first crossing of all: a
 full-torus model of a torus segment then is not shadowed by its own missing
 part, and the inner wall seen through a cut end (where the ray leaves the
-model's solid) is explained. No NaN reaches the solver: invalid rays and degenerate lanes give a zero
-residual with zero derivatives.
+model's solid) is explained. No NaN reaches the solver: invalid rays and
+degenerate lanes give a zero residual with zero derivatives.
 """
 
 from __future__ import annotations
