@@ -15,12 +15,12 @@ t_hit``, so the two pieces join and early iterates keep their data.
   residual as steeply as going in does. With the radial gap alone, a ray
   grazing a flat-topped tube scored the same however close the model came
   (``t_closest`` slides away along the ray as the gap closes): its pull
-  vanished, and fits of elliptical scans stopped in a false minimum up to 2
+  vanished, and fits of elliptical scans stopped in a false minimum up to 2.1
   Cramer-Rao sigmas from the optimum, one such ray left missing.
 - Where it lies beyond ``t_closest`` (the model bulges in front of the
   measured point), ``c`` is the radial ``gap / |d|`` from there to the
-  surface: the model should recede, and the chord, rising much faster than
-  the gap, made elbow-segment fits settle at a miss that zeroes it.
+  surface: the model should recede. (With the chord there too, 2 of 25
+  benchmark elbow-segment fits failed, against none.)
 
 Between the two, over the first ``CHORD_BLEND`` (1%) of a tube radius
 beyond ``t_closest``, the continuation passes linearly from one to the
