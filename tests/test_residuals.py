@@ -27,7 +27,8 @@ def _reference(height, depth):
     """The continuation from first principles: ``t_c`` minimises
     ``q = ((rho - R)^2 + y^2) / r^2`` along the ray (dense samples near the
     far tube, then a parabola through the best three); the half chord is
-    ``sqrt(2 (q_min - 1) / q'')``; the gap is ``|(rho - R, y)| - r``."""
+    ``h = sqrt(2 (q_min - 1) / q'')``, softened to ``sqrt(h^2 + s^2) - s``;
+    the gap is ``|(rho - R, y)| - r``."""
     t = np.linspace(-X0 + 0.2, -X0 + 2.0, 200001)  # around the tube at x = +1
     rho = np.abs(X0 + t)
     q = ((rho - R) ** 2 + height**2) / r**2
@@ -38,7 +39,8 @@ def _reference(height, depth):
     rho_c = abs(X0 + t_c)
     q_min = ((rho_c - R) ** 2 + height**2) / r**2
     gap = np.hypot(rho_c - R, height) - r
-    chord = np.sqrt(2 * (q_min - 1) / q2)
+    soft = 0.03 * r  # the softening (CHORD_SOFT tube radii; the rays have |d| = 1)
+    chord = np.sqrt(2 * (q_min - 1) / q2 + soft**2) - soft
     e = t_c - depth
     return e + (max(chord, gap) if e >= 0 else gap)
 

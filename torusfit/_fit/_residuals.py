@@ -52,6 +52,8 @@ LOSSES = ("huber", "cauchy", "linear")
 # less than this many tube radii, its continuation moves from the half chord
 # to the radial gap (see the module docstring).
 CHORD_BLEND = 0.01
+# The half chord's softening length, in tube radii (see _half_chord).
+CHORD_SOFT = 0.03
 
 
 def _frame(torus: Torus, o, d):
@@ -80,13 +82,16 @@ def _radial_gap(torus: Torus, A, P):
     return jnp.where(pos, n * (1 - jax.lax.rsqrt(jnp.where(pos, q, 1))), -torus.r1), q
 
 
-def _half_chord(q, q2):
-    """``sqrt(2 (q - 1) / q'')``: at a miss's closest approach (``q > 1``, a
-    minimum with ``q'' > 0``) how far along the ray the model's entry would
-    lie before it, mirrored; 0 elsewhere."""
+def _half_chord(q, q2, soft):
+    """``sqrt(h^2 + soft^2) - soft`` with ``h = sqrt(2 (q - 1) / q'')``: at a
+    miss's closest approach (``q > 1``, a minimum with ``q'' > 0``) how far
+    along the ray the model's entry would lie before it, mirrored; 0
+    elsewhere. The softening bounds its slope near tangency, where ``h``'s
+    own is unbounded: a gross outlier just outside the silhouette then has
+    a bounded pull under the robust loss, as with the gap."""
     x = 2 * (q - 1) / jnp.where(q2 > 0, q2, 1)
     ok = (q2 > 0) & (x > 0)
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1)), 0)
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 0) + soft * soft) - soft, 0)
 
 
 def _q_slope(torus: Torus, A, Q, d, t, inv_dn):
@@ -176,7 +181,8 @@ def depth_residuals(
     # CHORD_BLEND tube radii beyond it (see the module docstring).
     e = t_c - t_safe
     share = jnp.clip(1 + e / (CHORD_BLEND * tube), 0, 1)
-    miss_res = e + gap + jnp.maximum(_half_chord(q, q2) - gap, 0) * share
+    chord = _half_chord(q, q2, CHORD_SOFT * tube)
+    miss_res = e + gap + jnp.maximum(chord - gap, 0) * share
     r = jnp.where(hit, hit_res, miss_res)
     return jnp.where(valid & jnp.isfinite(r), r, 0)
 
