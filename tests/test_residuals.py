@@ -95,3 +95,45 @@ def test_the_continuation_is_continuous_where_the_closest_approach_passes_the_me
     assert np.all(np.diff(res) < 0)  # a deeper measurement, a smaller residual
     np.testing.assert_allclose(res[[0, -1]], [_reference(heights[0], depths[0]), _reference(heights[-1], depths[-1])],
                                rtol=1e-6)
+
+
+@pytest.mark.parametrize("miss_share", [0.1, 0.6])
+def test_the_continuation_on_the_missing_rays_alone_matches_all_rays(miss_share):
+    """From 4 * MISS_MIN rays on, the continuation is evaluated on the missing
+    rays gathered (at most a quarter of them; all rays when more miss): the
+    residuals and their Jacobian equal those of the same rays in small
+    batches, which take the all-rays path."""
+    import jax
+
+    from torusfit._fit import _params
+    from torusfit._fit._residuals import MISS_MIN
+
+    n = 4 * MISS_MIN
+    rng = np.random.default_rng(5)
+    # Rays from a camera at z = 3 towards the torus; a share of them aimed
+    # off the tube (misses), the rest at points of its top.
+    phi = rng.uniform(0, 2 * np.pi, n)
+    aim = np.stack([R * np.cos(phi), R * np.sin(phi), np.zeros(n)], -1)
+    off = rng.random(n) < miss_share
+    aim[off, :2] *= rng.choice([0.4, 1.6], off.sum())[:, None]
+    o = np.tile([0.1, -0.2, 3.0], (n, 1))
+    d = aim - o
+    depth = rng.uniform(0.8, 1.0, n) * (1 - r / np.linalg.norm(d, axis=1))
+    valid = np.ones(n, bool)
+    theta = _params.to_theta(TORUS, False)
+
+    def resid(th, sl):
+        torus = _params.from_theta(th, TORUS.axis, False)
+        return depth_residuals(torus, jnp.asarray(o[sl]), jnp.asarray(d[sl]), jnp.asarray(depth[sl]),
+                               jnp.asarray(valid[sl]))
+
+    whole = jax.jacfwd(lambda th: (resid(th, slice(None)),) * 2, has_aux=True)(theta)
+    parts = [jax.jacfwd(lambda th, k=k: (resid(th, slice(k, k + 1024)),) * 2, has_aux=True)(theta)
+             for k in range(0, n, 1024)]
+    J, res = whole
+    J_parts = np.concatenate([p[0] for p in parts])
+    r_parts = np.concatenate([p[1] for p in parts])
+    hit = np.asarray(torusfit.intersect(TORUS, o, d).hit)
+    assert 0.05 < 1 - hit.mean() < 0.7  # both regimes of the gathered path are exercised
+    np.testing.assert_allclose(np.asarray(res), r_parts, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(J), J_parts, rtol=1e-4, atol=1e-5)

@@ -54,6 +54,9 @@ LOSSES = ("huber", "cauchy", "linear")
 CHORD_BLEND = 0.01
 # The half chord's softening length, in tube radii (see _half_chord).
 CHORD_SOFT = 0.03
+# With at least four times this many rays the continuation is evaluated on
+# the missing rays only (see depth_residuals).
+MISS_MIN = 4096
 
 
 def _frame(torus: Torus, o, d):
@@ -173,6 +176,33 @@ def depth_residuals(
     t_hit = first_crossing(torus, o, d, t_min=t_min)
     hit = jnp.isfinite(t_hit)
     hit_res = jnp.where(hit, t_hit, t_safe) - t_safe
+    miss = valid & ~hit
+    n = t_safe.shape[0] if t_safe.ndim == 1 else 0
+    if n < 4 * MISS_MIN:
+        miss_res = _miss_residuals(torus, o, d, t_safe, inv_dn)
+    else:
+        # The continuation on the misses only, gathered into a quarter of
+        # the rays (the misses of a fit's iterates are 0-22% of its rays);
+        # on all rays where more miss.
+        m = n // 4
+
+        def gathered():
+            (idx,) = jnp.nonzero(miss, size=m, fill_value=n)
+            take = jnp.minimum(idx, n - 1)
+            sub = jax.tree.map(lambda x: x[take], (o, d, t_safe, inv_dn))
+            out = jnp.zeros_like(t_safe)
+            return out.at[idx].set(_miss_residuals(torus, *sub), mode="drop")
+
+        miss_res = jax.lax.cond(
+            jnp.sum(miss) <= m, gathered, lambda: _miss_residuals(torus, o, d, t_safe, inv_dn)
+        )
+    r = jnp.where(hit, hit_res, miss_res)
+    return jnp.where(valid & jnp.isfinite(r), r, 0)
+
+
+def _miss_residuals(torus: Torus, o, d, t_safe, inv_dn):
+    """The continuation of missing rays (see the module docstring)."""
+    tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) * inv_dn
     t_c, A, P_c, q2 = _closest_approach(torus, o, d, t_safe, inv_dn)
     gap, q = _radial_gap(torus, A, P_c)
     gap = gap * inv_dn
@@ -182,9 +212,7 @@ def depth_residuals(
     e = t_c - t_safe
     share = jnp.clip(1 + e / (CHORD_BLEND * tube), 0, 1)
     chord = _half_chord(q, q2, CHORD_SOFT * tube)
-    miss_res = e + gap + jnp.maximum(chord - gap, 0) * share
-    r = jnp.where(hit, hit_res, miss_res)
-    return jnp.where(valid & jnp.isfinite(r), r, 0)
+    return e + gap + jnp.maximum(chord - gap, 0) * share
 
 
 def point_residuals(

@@ -52,6 +52,9 @@ REJECT = 3.0
 COND_LIMIT = 100.0
 # Above this many measurements the first pass runs on this many of them.
 COARSE = 8192
+# The ridge of the Levenberg-Marquardt normal equations, relative to their
+# mean diagonal (see _RidgedCholesky): ~100 float32 epsilons.
+RIDGE = 1e-5
 # Huber's and Cauchy's tuning constants (95% efficiency at the normal).
 _TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
 
@@ -149,6 +152,29 @@ class NoiseFloorTrustRegion(optx.AbstractSearch):
         return step_size, accept | small | floor, result, _FloorState(inner, floor | settled)
 
 
+class _RidgedCholesky(lx.Cholesky):
+    """Cholesky for the normal equations of the damped Gauss-Newton system
+    ``[J; sqrt(lambda) I] dy = [r; 0]``, with a ridge of ``RIDGE`` of the
+    mean diagonal added, so that the factorisation exists in float32 however
+    small the damping (and the step stays finite on degenerate data).
+
+    The normal equations square the condition number of ``J``; in the scaled
+    parameters of :func:`_solve` it was at most 90 at the benchmark's
+    solutions (all families), so the step is accurate to about 5e-4 in
+    float32, and a solve's end point (``J^T r = 0``) does not depend on how
+    the steps are solved. Against Householder QR of the stacked system
+    (LAPACK's ``geqrf`` and the copies of ``J`` it needs: about 40% of a
+    step on the 640x480 scan) this is 1.2-1.5x faster per fit, with the
+    same benchmark figures."""
+
+    def init(self, operator, options):
+        G = operator.as_matrix()
+        n = G.shape[0]
+        ridge = RIDGE * jnp.trace(G) / n + jnp.finfo(G.dtype).tiny
+        G = G + ridge * jnp.eye(n, dtype=G.dtype)
+        return super().init(lx.TaggedLinearOperator(lx.MatrixLinearOperator(G), lx.positive_semidefinite_tag), options)
+
+
 def _ends_at_floor(cls):
     """``cls`` (an optimistix Gauss-Newton solver) that also ends on a step
     its :class:`NoiseFloorTrustRegion` took at the noise floor or found
@@ -177,7 +203,10 @@ def _solver(name: str, dtype, settle_accepted: bool = False):
     if name in trust_region:
         search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm, float(jnp.finfo(dtype).eps), _settle(dtype),
                                        settle_accepted)
-        solver = trust_region[name](rtol=rtol, atol=atol, norm=optx.rms_norm)
+        # Levenberg-Marquardt's damped system by its normal equations (see
+        # _RidgedCholesky); Dogleg's undamped Gauss-Newton point keeps QR.
+        ls = {"linear_solver": lx.Normal(_RidgedCholesky())} if name == "levenberg-marquardt" else {}
+        solver = trust_region[name](rtol=rtol, atol=atol, norm=optx.rms_norm, **ls)
         return eqx.tree_at(lambda s: s.search, solver, search)
     if name == "gauss-newton":
         return optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.QR())
