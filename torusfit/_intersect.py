@@ -484,7 +484,30 @@ def intersect(
             return _sharded_hit(mesh, shape, n, args)
     if n > 2 * _TILE and shared:
         return _tiled_hit(shape, n, args)
+    if shared and n >= _PAD_FROM and n % _LANES:
+        return _padded_hit(shape, n, args)
     return _hit(shape, *args)
+
+
+# XLA's CPU loops over a batch whose length is not a multiple of the vector
+# width run partly scalar: batches from _PAD_FROM rays on are padded to a
+# multiple of _LANES (45,827 rays: 8.2 Mray/s unpadded, 9.4 on 45,824).
+_LANES = 64
+_PAD_FROM = 4096
+
+
+def _padded_hit(shape, n, args):
+    """:func:`_hit` on the rays padded (repeating the last) to a multiple of
+    ``_LANES``, the padding dropped from the result."""
+    C, A, R, r1, r2, o, d, t_min, t_max, segment = args
+    m = -(-n // _LANES) * _LANES
+
+    def flat(x):
+        x = jnp.broadcast_to(x, shape + (3,)).reshape(n, 3)
+        return jnp.pad(x, ((0, m - n), (0, 0)), mode="edge")
+
+    h = _hit((m,), C, A, R, r1, r2, flat(o), flat(d), t_min, t_max, segment)
+    return jax.tree.map(lambda x: x[:n].reshape(shape + x.shape[1:]), h)
 
 
 def _sharded_hit(mesh, shape, n, args):
@@ -530,23 +553,27 @@ _TILE = 32768
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _tiled_hit(shape, n, args):
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
+    # nb tiles of at most _TILE rays, as equal as a multiple of _LANES allows:
+    # the padding is then under _LANES rays a tile (131,075 rays: 10.4 Mray/s
+    # in tiles of 32,768, a quarter of them padding).
     nb = -(-n // _TILE)
-    pad = nb * _TILE - n
+    tile = -(-n // (nb * _LANES)) * _LANES
+    pad = nb * tile - n
 
     def tiles(x):
         # x/y/z components, each contiguous: XLA vectorises loops over those.
         x = jnp.broadcast_to(x, shape + (3,)).reshape(n, 3)
         x = jnp.pad(x, ((0, pad), (0, 0)), mode="edge")
-        return tuple(x[:, i].reshape(nb, _TILE) for i in range(3))
+        return tuple(x[:, i].reshape(nb, tile) for i in range(3))
 
     def one(od):
         # x/y/z components out of the loop too: XLA writes those faster than slabs.
-        return _hit_parts((_TILE,), C, A, R, r1, r2, od[0], od[1], t_min, t_max, segment)
+        return _hit_parts((tile,), C, A, R, r1, r2, od[0], od[1], t_min, t_max, segment)
 
     t, hit, point, normal = jax.lax.map(one, (tiles(o), tiles(d)))
 
     def untile(x):
-        return x.reshape(nb * _TILE)[:n].reshape(shape)
+        return x.reshape(nb * tile)[:n].reshape(shape)
 
     return Hit(
         t=untile(t),
