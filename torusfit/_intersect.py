@@ -491,7 +491,7 @@ def intersect(
 
 # XLA's CPU loops over a batch whose length is not a multiple of the vector
 # width run partly scalar: batches from _PAD_FROM rays on are padded to a
-# multiple of _LANES (45,827 rays: 8.2 Mray/s unpadded, 9.4 on 45,824).
+# multiple of _LANES (45,827 rays: 4.9-6.8 Mray/s unpadded, 9.1-10.7 padded).
 _LANES = 64
 _PAD_FROM = 4096
 

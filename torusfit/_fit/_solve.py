@@ -162,10 +162,10 @@ class _RidgedCholesky(lx.Cholesky):
     parameters of :func:`_solve` it was at most 90 at the benchmark's
     solutions (all families), so the step is accurate to about 5e-4 in
     float32, and a solve's end point (``J^T r = 0``) does not depend on how
-    the steps are solved. Against Householder QR of the stacked system
-    (LAPACK's ``geqrf`` and the copies of ``J`` it needs: about 40% of a
-    step on the 640x480 scan) this is 1.2-1.5x faster per fit, with the
-    same benchmark figures."""
+    the steps are solved. Householder QR of the stacked system (LAPACK's
+    ``geqrf`` and the copies of ``J`` it needs) took about 40% of a step on
+    the 640x480 scan; with these normal equations the benchmark's accuracy
+    figures are unchanged."""
 
     def init(self, operator, options):
         G = operator.as_matrix()
