@@ -284,15 +284,13 @@ def test_public_api():
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("size", ["tiled", "padded"])
-def test_tiled_batches_match_the_single_pass_kernel(dtype, size):
+def test_tiled_batches_match_the_single_pass_kernel(dtype):
     # Above two tiles, rays against one torus run in a loop over equal tiles
-    # (padded to a multiple of the vector width); from _PAD_FROM rays, a
-    # batch of odd length is padded too; rays given their own t_max take the
-    # single-pass kernel. All must give the same hits.
-    from torusfit._intersect import _PAD_FROM, _TILE
+    # (each a multiple of the vector width, the last padded); rays given
+    # their own t_max take the single-pass kernel. Both must give the same hits.
+    from torusfit._intersect import _TILE
 
-    n = 2 * _TILE + 1234 if size == "tiled" else _PAD_FROM + 3
+    n = 2 * _TILE + 1234
     rng = np.random.default_rng(3)
     T = _torus(dtype, r1=0.3)
     o = (rng.normal(size=(n, 3)) * 2.5).astype(dtype)

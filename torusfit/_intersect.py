@@ -484,30 +484,12 @@ def intersect(
             return _sharded_hit(mesh, shape, n, args)
     if n > 2 * _TILE and shared:
         return _tiled_hit(shape, n, args)
-    if shared and n >= _PAD_FROM and n % _LANES:
-        return _padded_hit(shape, n, args)
     return _hit(shape, *args)
 
 
-# XLA's CPU loops over a batch whose length is not a multiple of the vector
-# width run partly scalar: batches from _PAD_FROM rays on are padded to a
-# multiple of _LANES (45,827 rays: 4.9-6.8 Mray/s unpadded, 9.1-10.7 padded).
+# Tiles are multiples of this many rays: XLA's CPU loops over a length that
+# is not a multiple of the vector width run partly scalar.
 _LANES = 64
-_PAD_FROM = 4096
-
-
-def _padded_hit(shape, n, args):
-    """:func:`_hit` on the rays padded (repeating the last) to a multiple of
-    ``_LANES``, the padding dropped from the result."""
-    C, A, R, r1, r2, o, d, t_min, t_max, segment = args
-    m = -(-n // _LANES) * _LANES
-
-    def flat(x):
-        x = jnp.broadcast_to(x, shape + (3,)).reshape(n, 3)
-        return jnp.pad(x, ((0, m - n), (0, 0)), mode="edge")
-
-    h = _hit((m,), C, A, R, r1, r2, flat(o), flat(d), t_min, t_max, segment)
-    return jax.tree.map(lambda x: x[:n].reshape(shape + x.shape[1:]), h)
 
 
 def _sharded_hit(mesh, shape, n, args):
