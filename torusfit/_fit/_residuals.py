@@ -183,7 +183,8 @@ def depth_residuals(
     else:
         # The continuation on the misses only, gathered into a quarter of
         # the rays (the misses of a fit's iterates are 0-22% of its rays);
-        # on all rays where more miss.
+        # on all rays where more miss. (Under vmap over scans the cond's
+        # predicate is batched and both branches run: correct, not faster.)
         m = n // 4
 
         def gathered():
