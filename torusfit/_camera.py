@@ -298,7 +298,10 @@ class Camera(eqx.Module):
     def _rays(self, unit: bool):
         _, _, _, _, rot, t = self._fields(2)
         d_cam = self.pixel_directions(unit)
-        d = jnp.einsum("...ij,...j->...i", rot, d_cam)
+        # ``rot @ d_cam`` by components: XLA's CPU dot over a last axis of 3
+        # took 3.8 against 0.7 ms for a 640x480 image.
+        x, y, z = d_cam[..., 0], d_cam[..., 1], d_cam[..., 2]
+        d = jnp.stack([rot[..., i, 0] * x + rot[..., i, 1] * y + rot[..., i, 2] * z for i in range(3)], -1)
         o = jnp.broadcast_to(t, d.shape)
         return o, d
 

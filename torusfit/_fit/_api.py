@@ -91,9 +91,32 @@ def _norm3(x):
     return np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] + x[..., 2] * x[..., 2])
 
 
+def _at_valid(valid, values, fill, dtype=None):
+    """An array shaped like ``valid`` (plus the trailing shape of what
+    ``values`` gives), ``values(i)`` at the flat indices ``i`` of its valid
+    entries and ``fill`` elsewhere: the per-measurement arithmetic on the
+    valid ones only (a sixth of a 640x480 scan of a pipe elbow: 1 against
+    6 ms for its points)."""
+    idx = np.flatnonzero(valid)
+    v = np.asarray(values(idx))
+    out = np.full((valid.size,) + v.shape[1:], fill, dtype or v.dtype)
+    out[idx] = v
+    return out.reshape(valid.shape + v.shape[1:])
+
+
+def _points(o, d, depth, valid):
+    """The measured points ``o + depth * d``, NaN where not ``valid``."""
+    o3, d3, z = o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1)
+    return _at_valid(valid, lambda i: o3[i] + z[i, None] * d3[i], np.nan, depth.dtype)
+
+
 def _valid(o, d, depth, what="depth"):
     with np.errstate(invalid="ignore", over="ignore"):
-        valid = np.isfinite(depth) & (depth > 0) & _finite3(o) & _finite3(d) & (_norm3(d) > 0)
+        valid = np.isfinite(depth) & (depth > 0)
+        # The rays only where there is a depth (a sixth of a 640x480 elbow scan).
+        idx = np.flatnonzero(valid)
+        o3, d3 = o.reshape(-1, 3)[idx], d.reshape(-1, 3)[idx]
+        valid.reshape(-1)[idx] = _finite3(o3) & _finite3(d3) & (_norm3(d3) > 0)
     n = int(np.sum(valid))
     if n == 0:
         raise ValueError(f"fit: no valid {what} (all NaN, non-positive or with bad rays)")
@@ -361,13 +384,17 @@ def depth_noise(depth, mask) -> float:
     rows and columns over triples of ``mask``ed pixels, divided by
     ``sqrt(6)``. A smooth surface adds its curvature at the pixel scale, so
     this errs high. ``nan`` with fewer than 30 triples."""
-    z = np.where(np.asarray(mask), np.asarray(depth, np.float64), np.nan)
+    m = np.asarray(mask, bool)
+    z = np.asarray(depth)
     if z.ndim < 2:
         return math.nan
     parts = []
     for axis in (-1, -2):
-        a = np.moveaxis(z, axis, -1)
-        d2 = a[..., :-2] - 2 * a[..., 1:-1] + a[..., 2:]
+        a, b = np.moveaxis(z, axis, -1), np.moveaxis(m, axis, -1)
+        # Only the triples of masked pixels (a sixth of a 640x480 elbow scan's).
+        ok = b[..., :-2] & b[..., 1:-1] & b[..., 2:]
+        lo, mid, hi = (a[..., k : a.shape[-1] - 2 + k][ok].astype(np.float64) for k in range(3))
+        d2 = lo - 2 * mid + hi
         parts.append(d2[np.isfinite(d2)])
     d2 = np.concatenate(parts)
     if d2.size < 30:
@@ -476,7 +503,7 @@ def fit(
     # of one image, at all pixels of several views, from neighbours for flat rays.
     # (Every array keeps a size fixed by the input's shape, so a new scan of
     # the same size compiles nothing.)
-    points = np.where(valid[..., None], o + np.where(valid, depth, 0)[..., None] * d, np.nan).astype(depth.dtype)
+    points = _points(o, d, depth, valid)
     depth_nan = np.where(valid, depth, np.nan).astype(depth.dtype)
     if depth.ndim == 2:
         sample, first = _pixel_sample(valid, min(N_NORMALS, valid.size))
@@ -496,7 +523,7 @@ def fit(
     normals, nvalid = np.asarray(normals), np.asarray(nvalid)
     all_valid = valid
     if remove_planes:
-        ranges = np.where(valid, depth * _norm3(d), 0)
+        ranges = _at_valid(valid, lambda i: depth.reshape(-1)[i] * _norm3(d.reshape(-1, 3)[i]), 0)
         valid, nvalid = _set_planes_aside(points, valid, sample, normals, nvalid, ranges, image=depth.ndim >= 2)
     start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)

@@ -164,23 +164,31 @@ def plane_pixels(points, valid, sample, normals, has_normal, *, ranges=None, ima
     valid = np.asarray(valid, bool)
     points = np.asarray(points).reshape(-1, 3)
     vf = valid.reshape(-1)
+    # Everything below is over the valid measurements only (a sixth of a
+    # 640x480 scan of a pipe elbow); ``Sv`` are the sample's positions among them.
+    vidx = np.flatnonzero(vf)
+    if vidx.size == 0:
+        return np.zeros(valid.shape, bool), []
     S = np.asarray(sample, np.int64).reshape(-1)
-    Pf = None  # every point in float64, made once a plane passes the sample's test
+    s_ok = vf[S]
+    Sv = np.where(s_ok, np.searchsorted(vidx, S), 0)
+    Pv = None  # the valid points in float64, made once a plane passes the sample's test
     Ns = np.asarray(normals, np.float64).reshape(-1, 3)
-    hs = np.asarray(has_normal, bool).reshape(-1) & vf[S] & np.all(np.isfinite(Ns), -1)
+    hs = np.asarray(has_normal, bool).reshape(-1) & s_ok & np.all(np.isfinite(Ns), -1)
     Ns = np.where(hs[:, None], Ns, 0.0)
-    rf = None if ranges is None else np.where(valid, np.asarray(ranges, np.float64), 0.0).reshape(-1)
+    rv = None if ranges is None else np.asarray(ranges, np.float64).reshape(-1)[vidx]
     rng = np.random.default_rng(seed)
     cos_max = math.cos(math.radians(MAX_ANGLE_DEG))
-    removed = np.zeros(vf.shape, bool)
+    removed = np.zeros(vidx.shape, bool)
     planes = []
     for _ in range(max_planes):
-        left = vf & ~removed
-        cand = np.flatnonzero(left[S])
+        left = ~removed
+        s_left = left[Sv] & s_ok
+        cand = np.flatnonzero(s_left)
         if np.sum(left) < MIN_REMAINING or cand.size == 0:
             break
         pick = rng.choice(cand, min(N_SAMPLE, cand.size), replace=False)
-        Ps, rs = points[S[pick]].astype(np.float64), None if rf is None else rf[S[pick]]
+        Ps, rs = points[S[pick]].astype(np.float64), None if rv is None else rv[Sv[pick]]
         best = _best_plane(Ps, Ns[pick], hs[pick], rs, rng)
         if best is None:
             break
@@ -189,21 +197,23 @@ def plane_pixels(points, valid, sample, normals, has_normal, *, ranges=None, ima
         # measured on every point (the scans without a plane, most of them).
         if np.sum(np.abs(Ps @ n - c) <= tol(rs)) < 0.5 * MIN_FRACTION * pick.size:
             break
-        if Pf is None:
-            Pf = np.where(vf[:, None], points.astype(np.float64), 0.0)
-        on = left & (np.abs(Pf @ n - c) <= tol(rf))
+        if Pv is None:
+            Pv = points[vidx].astype(np.float64)
+        on = left & (np.abs(Pv @ n - c) <= tol(rv))
         if image and valid.ndim >= 2:
-            on_img, left_img = on.reshape(valid.shape), left.reshape(valid.shape)
-            on = (on_img | (left_img & (_neighbour_count(on_img) >= 5))).reshape(-1)
-        if np.sum(on) < MIN_FRACTION * np.sum(left) or np.sum(on) < MIN_FRACTION / 2 * np.sum(vf):
+            on_img = np.zeros(vf.shape, bool)
+            on_img[vidx[on]] = True
+            on |= left & (_neighbour_count(on_img.reshape(valid.shape)).reshape(-1)[vidx] >= 5)
+        if np.sum(on) < MIN_FRACTION * np.sum(left) or np.sum(on) < MIN_FRACTION / 2 * vidx.size:
             break
-        s_on = on[S] & hs
+        s_on = on[Sv] & hs
         if np.sum(s_on & (np.abs(Ns @ n) >= cos_max)) < MIN_AGREE * np.sum(s_on):
             break  # a curved surface's band (normals tilting across it), not a plane
-        s_left = left[S]
-        rest = np.sum(hs & s_left & ~on[S]) / max(np.sum(s_left), 1) * np.sum(left)
+        rest = np.sum(hs & s_left & ~on[Sv]) / max(np.sum(s_left), 1) * np.sum(left)
         if rest < MIN_REMAINING:
             break  # the scan is this plane: nothing to set it aside for
         removed |= on
         planes.append((n, c, int(np.sum(on))))
-    return removed.reshape(valid.shape), planes
+    mask = np.zeros(vf.shape, bool)
+    mask[vidx[removed]] = True
+    return mask.reshape(valid.shape), planes
