@@ -452,3 +452,63 @@ def test_the_start_sees_each_pixel_of_a_small_scan_once(monkeypatch):
     o, d = scan.rays()
     with pytest.raises(Seen):
         torusfit.fit(o, d, depth)
+
+
+def _naive_depth_noise(depth, mask):
+    """depth_noise's definition, pixel by pixel: second differences of
+    three masked, finite neighbours along rows and columns of each image."""
+    z = np.asarray(depth, np.float64).reshape((-1,) + depth.shape[-2:])
+    m = np.asarray(mask).reshape(z.shape)
+    d2 = []
+    for img, ok in zip(z, m):
+        H, W = img.shape
+        for i in range(H):
+            for j in range(W):
+                for di, dj in ((0, 1), (1, 0)):
+                    k = [(i + s * di, j + s * dj) for s in (-1, 0, 1)]
+                    if all(0 <= a < H and 0 <= b < W and ok[a, b] for a, b in k):
+                        v = img[k[0]] - 2 * img[k[1]] + img[k[2]]
+                        if np.isfinite(v):
+                            d2.append(v)
+    if len(d2) < 30:
+        return math.nan
+    return 1.4826 * float(np.median(np.abs(d2))) / math.sqrt(6)
+
+
+@pytest.mark.parametrize("shape", [(9, 13), (2, 7, 6), (4, 4)])
+def test_depth_noise_matches_its_definition_pixel_by_pixel(shape):
+    from torusfit._fit._api import depth_noise
+
+    rng = np.random.default_rng(sum(shape))
+    depth = (2 + 0.01 * rng.normal(size=shape)).astype(np.float32)
+    depth[rng.random(shape) < 0.1] = np.nan
+    depth.flat[0] = np.inf
+    mask = rng.random(shape) < 0.8
+    want = _naive_depth_noise(depth, mask)
+    with np.errstate(invalid="ignore"):
+        got = depth_noise(depth, mask)
+    if math.isnan(want):  # (4, 4): under 30 triples
+        assert math.isnan(got)
+    else:
+        assert got == pytest.approx(want, rel=1e-12)
+    assert math.isnan(depth_noise(depth.reshape(-1), mask.reshape(-1)))  # flat rays: no images
+
+
+def test_valid_measurements_need_a_positive_depth_and_a_finite_nonzero_ray():
+    from torusfit._fit._api import _points, _valid
+
+    rng = np.random.default_rng(3)
+    n = 400
+    o, d = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    depth = rng.uniform(-0.5, 2, n)
+    depth[rng.random(n) < 0.1] = np.nan
+    o[rng.random(n) < 0.05, rng.integers(0, 3)] = np.inf
+    d[rng.random(n) < 0.05, rng.integers(0, 3)] = np.nan
+    d[rng.random(n) < 0.05] = 0
+    want = np.array([bool(np.isfinite(z) and z > 0 and np.all(np.isfinite(a)) and np.all(np.isfinite(b))
+                          and np.any(b != 0)) for a, b, z in zip(o, d, depth)])
+    got = _valid(o, d, depth)
+    np.testing.assert_array_equal(got, want)
+    pts = _points(o, d, depth, got)
+    np.testing.assert_array_equal(pts[got], o[got] + depth[got, None] * d[got])
+    assert np.all(np.isnan(pts[~got]))
