@@ -5,6 +5,7 @@ curvature there, the gap from the exact distance to a circular tube."""
 
 import numpy as np
 import pytest
+import jax
 import jax.numpy as jnp
 
 import torusfit
@@ -97,14 +98,25 @@ def test_the_continuation_is_continuous_where_the_closest_approach_passes_the_me
                                rtol=1e-6)
 
 
+@jax.jit  # compiled once per size (16,384 rays, the 1,024-ray batches) for both cases
+def _residuals_and_jacobian(theta, *rays):
+    """``(J, r)``: the depth residuals of ``TORUS`` at the parameter vector
+    ``theta`` along ``rays`` and their ``jacfwd`` Jacobian."""
+    from torusfit._fit import _params
+
+    def resid(th):
+        r = depth_residuals(_params.from_theta(th, TORUS.axis, False), *rays)
+        return r, r
+
+    return jax.jacfwd(resid, has_aux=True)(theta)
+
+
 @pytest.mark.parametrize("miss_share", [0.1, 0.6])
 def test_the_continuation_on_the_missing_rays_alone_matches_all_rays(miss_share):
     """From 4 * MISS_MIN rays on, the continuation is evaluated on the missing
     rays gathered (at most a quarter of them; all rays when more miss): the
     residuals and their Jacobian equal those of the same rays in small
     batches, which take the all-rays path."""
-    import jax
-
     from torusfit._fit import _params
     from torusfit._fit._residuals import MISS_MIN
 
@@ -122,14 +134,11 @@ def test_the_continuation_on_the_missing_rays_alone_matches_all_rays(miss_share)
     valid = np.ones(n, bool)
     theta = _params.to_theta(TORUS, False)
 
-    def resid(th, sl):
-        torus = _params.from_theta(th, TORUS.axis, False)
-        return depth_residuals(torus, jnp.asarray(o[sl]), jnp.asarray(d[sl]), jnp.asarray(depth[sl]),
-                               jnp.asarray(valid[sl]))
+    def rays(sl):
+        return [jnp.asarray(x[sl]) for x in (o, d, depth, valid)]
 
-    whole = jax.jacfwd(lambda th: (resid(th, slice(None)),) * 2, has_aux=True)(theta)
-    parts = [jax.jacfwd(lambda th, k=k: (resid(th, slice(k, k + 1024)),) * 2, has_aux=True)(theta)
-             for k in range(0, n, 1024)]
+    whole = _residuals_and_jacobian(theta, *rays(slice(None)))
+    parts = [_residuals_and_jacobian(theta, *rays(slice(k, k + 1024))) for k in range(0, n, 1024)]
     J, res = whole
     J_parts = np.concatenate([p[0] for p in parts])
     r_parts = np.concatenate([p[1] for p in parts])
