@@ -101,8 +101,9 @@ def test_misses_have_zero_finite_gradients():
         g = grad(params, o, d)
         for leaf in jax.tree.leaves(g):
             assert np.all(np.isfinite(np.asarray(leaf)))
-    # Rows that miss contribute exactly zero.
-    rows = np.array([0, 2, 3])
+    # Rows that miss contribute exactly zero. (Four of them, one twice: the
+    # shape of the rays above, whose gradient program is compiled already.)
+    rows = np.array([0, 2, 3, 0])
     g_miss = jax.grad(loss, argnums=(0, 1, 2))(params, o[rows], d[rows])
     for leaf in jax.tree.leaves(g_miss):
         assert np.all(np.asarray(leaf) == 0)
