@@ -178,8 +178,12 @@ def depth_residuals(
     hit_res = jnp.where(hit, t_hit, t_safe) - t_safe
     miss = valid & ~hit
     n = t_safe.shape[0] if t_safe.ndim == 1 else 0
+
+    def all_rays():
+        return _miss_residuals(torus, o, d, t_safe, inv_dn)
+
     if n < 4 * MISS_MIN:
-        miss_res = _miss_residuals(torus, o, d, t_safe, inv_dn)
+        miss_res = all_rays()
     else:
         # The continuation on the misses only, gathered into a quarter of
         # the rays (the misses of a fit's iterates are 0-22% of its rays);
@@ -194,9 +198,7 @@ def depth_residuals(
             out = jnp.zeros_like(t_safe)
             return out.at[idx].set(_miss_residuals(torus, *sub), mode="drop")
 
-        miss_res = jax.lax.cond(
-            jnp.sum(miss) <= m, gathered, lambda: _miss_residuals(torus, o, d, t_safe, inv_dn)
-        )
+        miss_res = jax.lax.cond(jnp.sum(miss) <= m, gathered, all_rays)
     r = jnp.where(hit, hit_res, miss_res)
     return jnp.where(valid & jnp.isfinite(r), r, 0)
 
