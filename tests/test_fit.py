@@ -14,6 +14,7 @@ import torusfit
 from torusfit import Torus
 from torusfit._bench.fit import make_case
 from torusfit._fit import _solve
+from torusfit._fit._result import FLAG_MISMATCH
 
 # coarse= for fit_core: no coarse first pass, so both passes run in one loop
 # and the solve is traced and compiled once (the test's time is compiling).
@@ -85,6 +86,45 @@ def test_not_a_torus_is_not_a_confident_fit():
     assert not bool(res.converged)
     assert any(issubclass(w.category, torusfit.FitWarning) for w in caught)
     assert res.message
+
+
+@SHARED_F32
+@pytest.mark.parametrize("restarts", [0, None])  # none, or the default number
+def test_a_start_that_does_not_explain_the_data_is_replaced(monkeypatch, restarts):
+    # The first automatic start lands in a wrong basin (here: forced, a
+    # torus 20 times too large beside the real one). Its fit's residuals are
+    # many times the depth noise between neighbouring pixels, so fresh
+    # starts are drawn until one explains the data; without them the fit
+    # reports that it failed.
+    from torusfit._fit import _api
+
+    scan = data_synth.synth("random", seed=0)
+    o, d = (np.asarray(x, np.float32) for x in scan.rays())
+    real, calls = _api.initial_guess, []
+
+    def first_one_wrong(*args, **kwargs):
+        guess, info = real(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:
+            R = 20 * guess.R
+            guess = Torus(guess.center - R * jnp.asarray([1.0, 0.0, 0.0], guess.R.dtype), guess.axis, R,
+                          10 * guess.r1, 10 * guess.r2)
+        return guess, info
+
+    monkeypatch.setattr(_api, "initial_guess", first_one_wrong)
+    if restarts is not None:
+        monkeypatch.setattr(_api, "MISMATCH_RESTARTS", restarts)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torusfit.FitWarning)
+        res = torusfit.fit(o, d, np.asarray(scan.depth, np.float32))
+    if restarts == 0:
+        assert len(calls) == 1
+        assert not bool(res.converged) and int(res.flags) & FLAG_MISMATCH, res.message
+        return
+    assert len(calls) >= 2
+    assert bool(res.converged), res.message
+    err = _errors(res, scan.truth)
+    assert err["center"] < 0.01 and err["axis_deg"] < 1 and err["R"] < 0.02 and err["r1"] < 0.03, err
 
 
 # Elliptical float32 fits at 120x90 (padded to 4096 rays), which compile once

@@ -208,6 +208,35 @@ def _pixel_sample(valid: np.ndarray, size: int, seed: int = 0) -> tuple[np.ndarr
     return np.concatenate([idx, rng.choice(idx, size - idx.size)]), np.arange(size) < idx.size
 
 
+def _image_sample(o, d, depth_nan, points, valid):
+    """Normals at a sample of ``N_NORMALS`` of one image's ``valid`` pixels
+    (all of them in smaller images; :func:`_pixel_sample`), from image
+    neighbours: ``(sample, points, normals, has_normal)``, the points NaN
+    at the sample's repeats."""
+    sample, first = _pixel_sample(valid, min(N_NORMALS, valid.size))
+    rows, cols = np.divmod(sample, depth_nan.shape[1])
+    _, normals, nvalid = _normals_at_pixels(o, d, depth_nan, rows, cols)
+    # Each pixel once: the repeats padding a small scan's sample are left
+    # out (a few hundred normals seen a dozen times each made the start
+    # fail on small scans).
+    nvalid = np.asarray(nvalid) & first
+    sampled = np.where(first[:, None], points.reshape(-1, 3)[sample], np.nan)
+    return sample, sampled, np.asarray(normals), nvalid
+
+
+# Where the planes set aside took more than half of the sample's normals
+# (a board filling most of the image, a small torus beside it), the sample
+# is drawn again from the measurements that remain: a torus of 1,079 pixels
+# beside a board of 10,720 kept 153 of 2,048 normals, and the start failed.
+RESAMPLE = 0.5
+
+
+def _undersampled(has_normal, valid) -> bool:
+    """Whether the sample keeps normals at fewer than :data:`RESAMPLE` of
+    the measurements in ``valid`` it could hold (at most ``N_NORMALS``)."""
+    return int(np.sum(has_normal)) < RESAMPLE * min(N_NORMALS, int(np.sum(valid)))
+
+
 def _cloud_sample(points, valid, normals=None):
     """A sample of ``N_NORMALS`` of a point cloud's valid points (all of
     them in smaller clouds; :func:`_pixel_sample`) with their normals:
@@ -402,12 +431,52 @@ def depth_noise(depth, mask) -> float:
     return float(1.4826 * np.median(np.abs(d2)) / math.sqrt(6))
 
 
+def _mismatched(result: FitResult, depth) -> bool:
+    """Whether the fit's residual scale exceeds :data:`MISMATCH_RATIO` times
+    the depth noise between neighbouring inlier pixels of the images ``depth``."""
+    noise = depth_noise(depth, np.asarray(result.inliers).reshape(depth.shape))
+    return bool(np.isfinite(noise) and float(result.scale) > MISMATCH_RATIO * noise)
+
+
+# Fresh automatic starts (new keys) tried after a fit from the first start
+# that does not explain the data (:func:`_mismatched`): its start drew no
+# hypothesis near the torus. On small tori which draw does is luck: a fat
+# torus of 1,079 pixels seen from one side gave, with one key, only tori
+# some 20 times too large that fit the patch within 1% of its size, and
+# three of four other keys found it; a thin one of 285 pixels beside a
+# board, one key in six.
+MISMATCH_RESTARTS = 6
+
+
+def _restarts(result: FitResult, degenerate, depth, valid, run, samples, model, key):
+    """``(result, degenerate)``, or those of the first fit from up to
+    :data:`MISMATCH_RESTARTS` fresh starts that explains the data where
+    ``result`` does not; failing that, the fit of least :func:`_robust_cost`
+    among them all. ``samples`` are :func:`initial_guess`'s points, normals
+    and mask: the start's, and the sample drawn before the planes were set
+    aside where the start's was drawn again after (:data:`RESAMPLE`); the
+    restarts take them in turn, the other one first. ``run(start)`` fits
+    from a start."""
+    if not _mismatched(result, depth):
+        return result, degenerate
+    dtype = np.asarray(result.torus.R).dtype
+    tried = [(result, degenerate)]
+    for i, k in enumerate(jax.random.split(key, MISMATCH_RESTARTS)):
+        guess, info = initial_guess(*samples[(i + 1) % len(samples)], model=model, key=k)
+        fitted = run(jax.tree.map(lambda x: jnp.asarray(x, dtype), guess))
+        tried.append((fitted, bool(info.degenerate)))
+        if not _mismatched(fitted, depth):
+            return tried[-1]
+    scale = min(float(r.scale) for r, _ in tried)
+    if not (np.isfinite(scale) and scale > 0):
+        return result, degenerate
+    n_valid = int(np.sum(valid))
+    return min(tried, key=lambda rd: _robust_cost(rd[0], scale, n_valid))
+
+
 def _finish(result: FitResult, degenerate, start_time, shape, depth=None) -> FitResult:
     jax.block_until_ready(result)  # ``seconds`` is the wall time of the finished fit
-    mismatch = False
-    if depth is not None:
-        noise = depth_noise(depth, np.asarray(result.inliers).reshape(shape))
-        mismatch = bool(np.isfinite(noise) and float(result.scale) > MISMATCH_RATIO * noise)
+    mismatch = depth is not None and _mismatched(result, depth)
     flags = np.asarray(result.flags) | (FLAG_DEGENERATE_START if degenerate else 0) | (FLAG_MISMATCH if mismatch else 0)
     result = eqx.tree_at(
         lambda r: (r.flags, r.converged, r.seconds, r.inliers),
@@ -506,14 +575,7 @@ def fit(
     points = _points(o, d, depth, valid)
     depth_nan = np.where(valid, depth, np.nan).astype(depth.dtype)
     if depth.ndim == 2:
-        sample, first = _pixel_sample(valid, min(N_NORMALS, valid.size))
-        rows, cols = np.divmod(sample, depth.shape[1])
-        _, normals, nvalid = _normals_at_pixels(o, d, depth_nan, rows, cols)
-        # Each pixel once: the repeats padding a small scan's sample are left
-        # out (a few hundred normals seen a dozen times each made the start
-        # fail on small scans).
-        nvalid = np.asarray(nvalid) & first
-        sampled = np.where(first[:, None], points.reshape(-1, 3)[sample], np.nan)
+        sample, sampled, normals, nvalid = _image_sample(o, d, depth_nan, points, valid)
     elif depth.ndim > 2:
         sample = np.arange(valid.size)
         _, normals, nvalid = normals_from_depth(o, d, depth_nan)
@@ -521,10 +583,18 @@ def fit(
     else:
         sample, sampled, normals, nvalid = _cloud_sample(points, valid)
     normals, nvalid = np.asarray(normals), np.asarray(nvalid)
-    all_valid = valid
+    all_valid, first_sample = valid, None
     if remove_planes:
         ranges = _at_valid(valid, lambda i: depth.reshape(-1)[i] * _norm3(d.reshape(-1, 3)[i]), 0)
         valid, nvalid = _set_planes_aside(points, valid, sample, normals, nvalid, ranges, image=depth.ndim >= 2)
+        # (Several views have a normal at every pixel already.)
+        if depth.ndim <= 2 and _undersampled(nvalid, valid):
+            first_sample = (sampled, normals, nvalid)
+            if depth.ndim == 2:
+                sample, sampled, normals, nvalid = _image_sample(o, d, depth_nan, points, valid)
+            else:
+                sample, sampled, normals, nvalid = _cloud_sample(points, valid)
+            normals, nvalid = np.asarray(normals), np.asarray(nvalid)
     start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
@@ -540,6 +610,10 @@ def fit(
         first_steps = result.iterations
         result = run(result.torus)
         result = eqx.tree_at(lambda r: r.iterations, result, result.iterations + first_steps)
+    if init is None and depth.ndim >= 2:  # an automatic start that does not explain the data: others
+        samples = [(sampled, normals, nvalid)] + ([first_sample] if first_sample is not None else [])
+        result, degenerate = _restarts(result, degenerate, depth, valid, run, samples, model,
+                                       jax.random.fold_in(k_init, 1))
     if init is None:  # an automatic start: on a short arc, three more
         result = _other_basins(result, points.reshape(-1, 3), valid.reshape(-1), run)
     return _finish(result, degenerate, start_time, depth.shape, depth if depth.ndim >= 2 else None)
@@ -601,6 +675,8 @@ def fit_points(
     sample, sampled, nrm, nvalid = _cloud_sample(pts, valid, normals)
     if remove_planes:
         valid, nvalid = _set_planes_aside(pts, np.asarray(valid), sample, nrm, nvalid)
+        if _undersampled(nvalid, valid):
+            sample, sampled, nrm, nvalid = _cloud_sample(pts, valid, normals)
     key = jax.random.key(0) if key is None else key
     k_init, k_fit = jax.random.split(key)
     start, degenerate = _start(sampled, nrm, nvalid, model, k_init, init)
