@@ -528,7 +528,10 @@ def fit(
             more starts along the ring's curvature and keeps the best; if
             another of them fits about as well but far from it, the result
             is flagged ambiguous and ``converged`` is False:
-            :data:`ARC_RETRY`).
+            :data:`ARC_RETRY`). For images, a fit from the automatic start
+            whose residuals are several times the depth noise between
+            neighbouring pixels is repeated from up to
+            :data:`MISMATCH_RESTARTS` fresh starts.
         loss: ``"cauchy"`` (default), ``"huber"`` or ``"linear"``. Cauchy's
             loss is redescending: it ignores gross outliers (returns from
             behind, flying pixels, the rays past the end of a pipe-elbow
@@ -603,20 +606,26 @@ def fit(
         kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
     result = run(start)
+    image = depth if depth.ndim >= 2 else None
+    if init is None and image is not None:  # an automatic start that does not explain the data: others
+        samples = [(sampled, normals, nvalid)] + ([first_sample] if first_sample is not None else [])
+        result, degenerate = _restarts(result, degenerate, depth, valid, run, samples, model,
+                                       jax.random.fold_in(k_init, 1))
     aside = (all_valid & ~valid).reshape(-1)
-    if aside.any() and _explained_fraction(result.torus, result.scale, *(x[aside] for x in flat)) > PLANE_EXPLAINED:
+    # Only a fit that stands on its own reclaims a plane it explains: a wrong
+    # one, bent to the scattered returns beside a board, explained the board
+    # and was then fitted to it.
+    sound = bool(result.converged) and not degenerate and not (image is not None and _mismatched(result, image))
+    if (aside.any() and sound
+            and _explained_fraction(result.torus, result.scale, *(x[aside] for x in flat)) > PLANE_EXPLAINED):
         valid = all_valid
         run = functools.partial(run.func, flat, valid.reshape(-1), **run.keywords)
         first_steps = result.iterations
         result = run(result.torus)
         result = eqx.tree_at(lambda r: r.iterations, result, result.iterations + first_steps)
-    if init is None and depth.ndim >= 2:  # an automatic start that does not explain the data: others
-        samples = [(sampled, normals, nvalid)] + ([first_sample] if first_sample is not None else [])
-        result, degenerate = _restarts(result, degenerate, depth, valid, run, samples, model,
-                                       jax.random.fold_in(k_init, 1))
     if init is None:  # an automatic start: on a short arc, three more
         result = _other_basins(result, points.reshape(-1, 3), valid.reshape(-1), run)
-    return _finish(result, degenerate, start_time, depth.shape, depth if depth.ndim >= 2 else None)
+    return _finish(result, degenerate, start_time, depth.shape, image)
 
 
 def fit_points(
