@@ -56,6 +56,20 @@ def test_planes_are_found_and_the_torus_is_spared(preset, seed, options):
     assert np.sum(mask & torus) <= 0.02 * np.sum(torus), (np.sum(mask & torus), np.sum(torus))
 
 
+def test_a_boards_outlier_returns_go_with_it():
+    # 30% of all returns, the board's too, at a wrong depth along their ray
+    # (0.5-1.5 times the true one): the board's outliers are set aside with
+    # it (the neighbour rule, repeated), or beside a small torus they
+    # outnumber it and the start has a majority of outliers.
+    scene = data_synth.make_scene("random", 3, visible=1 / 3)
+    scene = scene.replace(noise=tuple(scene.noise) + (data_synth.Outliers(0.3),))
+    scan = data_synth.render(scene, 3)
+    mask, planes, torus, other = _mask(scan)
+    assert 1 <= len(planes) <= 2
+    assert np.sum(other & ~mask) <= 0.02 * np.sum(other), (np.sum(other & ~mask), np.sum(other))
+    assert np.sum(mask & torus) <= 0.02 * np.sum(torus), (np.sum(mask & torus), np.sum(torus))
+
+
 @pytest.mark.parametrize(
     "preset, seed",
     [

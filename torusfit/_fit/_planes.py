@@ -52,6 +52,7 @@ N_SIGMA = 3.5
 N_HYPOTHESES = 64
 N_SAMPLE = 4096
 N_BINS = 8  # range bins of the tolerance
+NEIGHBOUR_PASSES = 3  # of the rule that a pixel 5 of whose 8 neighbours are on the plane is on it
 
 
 def _refit(P, w):
@@ -201,9 +202,15 @@ def plane_pixels(points, valid, sample, normals, has_normal, *, ranges=None, ima
             Pv = points[vidx].astype(np.float64)
         on = left & (np.abs(Pv @ n - c) <= tol(rv))
         if image and valid.ndim >= 2:
-            on_img = np.zeros(vf.shape, bool)
-            on_img[vidx[on]] = True
-            on |= left & (_neighbour_count(on_img.reshape(valid.shape)).reshape(-1)[vidx] >= 5)
+            # Twice: with 30% outliers on a board, one pass left a fifth of
+            # them (those with four or more outlier neighbours), and beside
+            # a small torus they outnumbered it; the second pass takes most
+            # of those, while a torus's edge pixels along the board keep at
+            # most three board neighbours.
+            for _ in range(NEIGHBOUR_PASSES):
+                on_img = np.zeros(vf.shape, bool)
+                on_img[vidx[on]] = True
+                on |= left & (_neighbour_count(on_img.reshape(valid.shape)).reshape(-1)[vidx] >= 5)
         if np.sum(on) < MIN_FRACTION * np.sum(left) or np.sum(on) < MIN_FRACTION / 2 * vidx.size:
             break
         s_on = on[Sv] & hs
