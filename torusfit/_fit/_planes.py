@@ -18,8 +18,9 @@ both.
   bins, interpolated and extrapolated along the last slope (sensor noise
   grows with range, as its square for Kinect-like sensors).
 * **The mask.** Every valid point within the tolerance is on the plane,
-  and in an image so is a pixel 5 of whose 8 neighbours are (an outlier
-  return among a board's pixels is no torus evidence either). Normals are
+  and in an image so is a pixel 5 of whose 8 neighbours are, applied
+  :data:`NEIGHBOUR_PASSES` times (an outlier return among a board's pixels
+  is no torus evidence either). Normals are
   needed only at the sample: at a few thousand pixels they cost a fraction
   of a full image's.
 * **Acceptance.** A plane is set aside only if it holds at least
@@ -202,11 +203,12 @@ def plane_pixels(points, valid, sample, normals, has_normal, *, ranges=None, ima
             Pv = points[vidx].astype(np.float64)
         on = left & (np.abs(Pv @ n - c) <= tol(rv))
         if image and valid.ndim >= 2:
-            # Twice: with 30% outliers on a board, one pass left a fifth of
-            # them (those with four or more outlier neighbours), and beside
-            # a small torus they outnumbered it; the second pass takes most
-            # of those, while a torus's edge pixels along the board keep at
-            # most three board neighbours.
+            # Repeated: with 30% outliers on a board, one pass left a fifth
+            # of them (those with four or more outlier neighbours), and
+            # beside a small torus they outnumbered it; each further pass
+            # takes most of those left (213, 76, 37 of a board's 3,360
+            # pixels after one, two, three), while a torus's edge pixels
+            # along the board keep at most three board neighbours.
             for _ in range(NEIGHBOUR_PASSES):
                 on_img = np.zeros(vf.shape, bool)
                 on_img[vidx[on]] = True
