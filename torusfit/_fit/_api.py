@@ -449,7 +449,7 @@ MISMATCH_RESTARTS = 6
 
 
 def _restarts(result: FitResult, degenerate, depth, valid, run, samples, model, key):
-    """``(result, degenerate)``, or those of the first fit from up to
+    """``(result, degenerate, mismatched)``, or those of the first fit from up to
     :data:`MISMATCH_RESTARTS` fresh starts that explains the data where
     ``result`` does not; failing that, the fit of least :func:`_robust_cost`
     among them all. ``samples`` are :func:`initial_guess`'s points, normals
@@ -458,25 +458,29 @@ def _restarts(result: FitResult, degenerate, depth, valid, run, samples, model, 
     restarts take them in turn, the other one first. ``run(start)`` fits
     from a start."""
     if not _mismatched(result, depth):
-        return result, degenerate
+        return result, degenerate, False
     dtype = np.asarray(result.torus.R).dtype
-    tried = [(result, degenerate)]
+    tried = [(result, degenerate, True)]
     for i, k in enumerate(jax.random.split(key, MISMATCH_RESTARTS)):
         guess, info = initial_guess(*samples[(i + 1) % len(samples)], model=model, key=k)
         fitted = run(jax.tree.map(lambda x: jnp.asarray(x, dtype), guess))
-        tried.append((fitted, bool(info.degenerate)))
-        if not _mismatched(fitted, depth):
+        tried.append((fitted, bool(info.degenerate), _mismatched(fitted, depth)))
+        if not tried[-1][2]:
             return tried[-1]
-    scale = min(float(r.scale) for r, _ in tried)
+    scale = min(float(r.scale) for r, _, _ in tried)
     if not (np.isfinite(scale) and scale > 0):
-        return result, degenerate
+        return tried[0]
     n_valid = int(np.sum(valid))
-    return min(tried, key=lambda rd: _robust_cost(rd[0], scale, n_valid))
+    return min(tried, key=lambda rdm: _robust_cost(rdm[0], scale, n_valid))
 
 
-def _finish(result: FitResult, degenerate, start_time, shape, depth=None) -> FitResult:
+def _finish(result: FitResult, degenerate, start_time, shape, depth=None, mismatch=None) -> FitResult:
+    """The result with the start's and the mismatch check's verdicts folded
+    in; ``mismatch`` is :func:`_mismatched` of this result against the images
+    ``depth`` where already known (``None``: checked here)."""
     jax.block_until_ready(result)  # ``seconds`` is the wall time of the finished fit
-    mismatch = depth is not None and _mismatched(result, depth)
+    if mismatch is None:
+        mismatch = depth is not None and _mismatched(result, depth)
     flags = np.asarray(result.flags) | (FLAG_DEGENERATE_START if degenerate else 0) | (FLAG_MISMATCH if mismatch else 0)
     result = eqx.tree_at(
         lambda r: (r.flags, r.converged, r.seconds, r.inliers),
@@ -577,15 +581,19 @@ def fit(
     # the same size compiles nothing.)
     points = _points(o, d, depth, valid)
     depth_nan = np.where(valid, depth, np.nan).astype(depth.dtype)
-    if depth.ndim == 2:
-        sample, sampled, normals, nvalid = _image_sample(o, d, depth_nan, points, valid)
-    elif depth.ndim > 2:
+    def draw(valid):
+        """A sample of one image's pixels, or of a flat cloud's points, with normals."""
+        if depth.ndim == 2:
+            return _image_sample(o, d, depth_nan, points, valid)
+        sample, sampled, normals, nvalid = _cloud_sample(points, valid)
+        return sample, sampled, np.asarray(normals), np.asarray(nvalid)
+
+    if depth.ndim > 2:
         sample = np.arange(valid.size)
         _, normals, nvalid = normals_from_depth(o, d, depth_nan)
-        normals, nvalid, sampled = np.reshape(normals, (-1, 3)), np.reshape(nvalid, -1), points.reshape(-1, 3)
+        normals, nvalid, sampled = np.asarray(normals).reshape(-1, 3), np.asarray(nvalid).reshape(-1), points.reshape(-1, 3)
     else:
-        sample, sampled, normals, nvalid = _cloud_sample(points, valid)
-    normals, nvalid = np.asarray(normals), np.asarray(nvalid)
+        sample, sampled, normals, nvalid = draw(valid)
     all_valid, first_sample = valid, None
     if remove_planes:
         ranges = _at_valid(valid, lambda i: depth.reshape(-1)[i] * _norm3(d.reshape(-1, 3)[i]), 0)
@@ -593,11 +601,7 @@ def fit(
         # (Several views have a normal at every pixel already.)
         if depth.ndim <= 2 and _undersampled(nvalid, valid):
             first_sample = (sampled, normals, nvalid)
-            if depth.ndim == 2:
-                sample, sampled, normals, nvalid = _image_sample(o, d, depth_nan, points, valid)
-            else:
-                sample, sampled, normals, nvalid = _cloud_sample(points, valid)
-            normals, nvalid = np.asarray(normals), np.asarray(nvalid)
+            sample, sampled, normals, nvalid = draw(valid)
     start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
@@ -609,13 +613,16 @@ def fit(
     image = depth if depth.ndim >= 2 else None
     if init is None and image is not None:  # an automatic start that does not explain the data: others
         samples = [(sampled, normals, nvalid)] + ([first_sample] if first_sample is not None else [])
-        result, degenerate = _restarts(result, degenerate, depth, valid, run, samples, model,
-                                       jax.random.fold_in(k_init, 1))
+        result, degenerate, mismatch = _restarts(result, degenerate, depth, valid, run, samples, model,
+                                                 jax.random.fold_in(k_init, 1))
+    else:
+        mismatch = image is not None and _mismatched(result, image)
+    checked = result  # the fit that ``mismatch`` describes
     aside = (all_valid & ~valid).reshape(-1)
     # Only a fit that stands on its own reclaims a plane it explains: a wrong
     # one, bent to the scattered returns beside a board, explained the board
     # and was then fitted to it.
-    sound = bool(result.converged) and not degenerate and not (image is not None and _mismatched(result, image))
+    sound = bool(result.converged) and not degenerate and not mismatch
     if (aside.any() and sound
             and _explained_fraction(result.torus, result.scale, *(x[aside] for x in flat)) > PLANE_EXPLAINED):
         valid = all_valid
@@ -625,7 +632,7 @@ def fit(
         result = eqx.tree_at(lambda r: r.iterations, result, result.iterations + first_steps)
     if init is None:  # an automatic start: on a short arc, three more
         result = _other_basins(result, points.reshape(-1, 3), valid.reshape(-1), run)
-    return _finish(result, degenerate, start_time, depth.shape, image)
+    return _finish(result, degenerate, start_time, depth.shape, image, mismatch if result is checked else None)
 
 
 def fit_points(

@@ -212,7 +212,10 @@ def plane_pixels(points, valid, sample, normals, has_normal, *, ranges=None, ima
             for _ in range(NEIGHBOUR_PASSES):
                 on_img = np.zeros(vf.shape, bool)
                 on_img[vidx[on]] = True
-                on |= left & (_neighbour_count(on_img.reshape(valid.shape)).reshape(-1)[vidx] >= 5)
+                more = left & ~on & (_neighbour_count(on_img.reshape(valid.shape)).reshape(-1)[vidx] >= 5)
+                if not more.any():
+                    break
+                on |= more
         if np.sum(on) < MIN_FRACTION * np.sum(left) or np.sum(on) < MIN_FRACTION / 2 * vidx.size:
             break
         s_on = on[Sv] & hs
