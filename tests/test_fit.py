@@ -494,9 +494,10 @@ def test_the_start_sees_each_pixel_of_a_small_scan_once(monkeypatch):
         torusfit.fit(o, d, depth)
 
 
-def _naive_depth_noise(depth, mask):
-    """depth_noise's definition, pixel by pixel: second differences of
-    three masked, finite neighbours along rows and columns of each image."""
+def _naive_second_differences(depth, mask):
+    """second_differences' definition, pixel by pixel: ``|z0 - 2 z1 + z2|``
+    over three masked neighbours along the rows and columns of each image,
+    where finite."""
     z = np.asarray(depth, np.float64).reshape((-1,) + depth.shape[-2:])
     m = np.asarray(mask).reshape(z.shape)
     d2 = []
@@ -509,29 +510,80 @@ def _naive_depth_noise(depth, mask):
                     if all(0 <= a < H and 0 <= b < W and ok[a, b] for a, b in k):
                         v = img[k[0]] - 2 * img[k[1]] + img[k[2]]
                         if np.isfinite(v):
-                            d2.append(v)
-    if len(d2) < 30:
-        return math.nan
-    return 1.4826 * float(np.median(np.abs(d2))) / math.sqrt(6)
+                            d2.append(abs(v))
+    return np.sort(d2)
 
 
 @pytest.mark.parametrize("shape", [(9, 13), (2, 7, 6), (4, 4)])
-def test_depth_noise_matches_its_definition_pixel_by_pixel(shape):
-    from torusfit._fit._api import depth_noise
+def test_depth_noise_is_the_robust_scale_of_its_second_differences(shape):
+    from torusfit._fit._api import depth_noise, robust_noise_scale, second_differences
 
     rng = np.random.default_rng(sum(shape))
     depth = (2 + 0.01 * rng.normal(size=shape)).astype(np.float32)
     depth[rng.random(shape) < 0.1] = np.nan
     depth.flat[0] = np.inf
     mask = rng.random(shape) < 0.8
-    want = _naive_depth_noise(depth, mask)
+    want = _naive_second_differences(depth, mask)
     with np.errstate(invalid="ignore"):
-        got = depth_noise(depth, mask)
-    if math.isnan(want):  # (4, 4): under 30 triples
-        assert math.isnan(got)
+        got = second_differences(depth, mask)
+        noise = depth_noise(depth, mask)
+    np.testing.assert_array_equal(np.sort(got), want)
+    if want.size < 30:  # (4, 4): under 30 triples
+        assert math.isnan(noise)
     else:
-        assert got == pytest.approx(want, rel=1e-12)
+        assert noise == robust_noise_scale(want)
     assert math.isnan(depth_noise(depth.reshape(-1), mask.reshape(-1)))  # flat rays: no images
+
+
+@pytest.mark.parametrize("outliers", [0.0, 0.5, 0.75])
+def test_the_depth_noise_is_that_of_the_clean_second_differences_among_outliers(outliers):
+    # Second differences of Gaussian noise (sigma 0.003) and, for a fraction
+    # of them, of an outlier (up to +-1 m: a return at 0.5-1.5 times a depth
+    # of 1 m). A triple holds one with 21% of the returns outlying half the
+    # time, with 37% three times in four (1 - 0.63 ** 3); the plain MAD was
+    # then 3.3 and 70 times the noise.
+    from torusfit._fit._api import robust_noise_scale
+
+    rng = np.random.default_rng(7)
+    n, sigma = 4000, 0.003
+    d2 = math.sqrt(6) * sigma * rng.normal(size=n)
+    bad = rng.random(n) < outliers
+    d2[bad] = rng.uniform(-1.0, 1.0, bad.sum())
+    got = robust_noise_scale(d2)
+    assert got == pytest.approx(sigma, rel=0.1), got
+    mad = 1.4826 * np.median(np.abs(d2)) / math.sqrt(6)
+    if outliers:
+        assert mad > 3 * sigma  # what the check saw before
+    # Quantised depths (steps of sigma): a tenth of the values exactly zero.
+    q = np.round(d2 / sigma) * sigma
+    assert robust_noise_scale(q) == pytest.approx(sigma, rel=0.35)
+    assert math.isnan(robust_noise_scale(np.zeros(100)))
+    assert math.isnan(robust_noise_scale(d2[:29]))
+
+
+def test_a_wrong_fit_that_takes_the_outliers_as_inliers_does_not_explain_the_data():
+    # The pipe elbow preset (Kinect noise, flying pixels, outliers) with 30%
+    # more of the returns at a wrong depth. A wrong fit whose residual scale is 10 times the noise, with
+    # every return an inlier, is flagged (the benchmark's segment seed
+    # 40007: a torus 5 times too fat, scale 0.07 m, noise 0.0024 m, which
+    # the plain MAD of the second differences put at 0.09 m); one with
+    # 1.5 times the noise is not.
+    from types import SimpleNamespace
+
+    from torusfit._fit._api import MISMATCH_RATIO, _mismatched, depth_noise
+
+    scene = data_synth.make_scene("pipe_elbow", 0)
+    clean = np.asarray(data_synth.render(scene.replace(noise=()), 0).depth)
+    scene = scene.replace(noise=tuple(scene.noise) + (data_synth.Outliers(0.3),))
+    depth = np.asarray(data_synth.render(scene, 0).depth)
+    valid = np.isfinite(depth)
+    good = valid & (np.abs(depth - clean) < 0.02 * clean)
+    assert np.sum(valid & ~good) > 0.25 * np.sum(valid)
+    noise = depth_noise(depth, good)
+    assert depth_noise(depth, valid) == pytest.approx(noise, rel=0.2)
+    for ratio, flagged in ((10.0, True), (1.5, False)):
+        fit = SimpleNamespace(inliers=valid, scale=ratio * noise)
+        assert _mismatched(fit, depth) == flagged, (ratio, MISMATCH_RATIO)
 
 
 def test_valid_measurements_need_a_positive_depth_and_a_finite_nonzero_ray():

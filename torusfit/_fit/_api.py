@@ -10,6 +10,7 @@ import functools
 import math
 import time
 import warnings
+from statistics import NormalDist
 
 import equinox as eqx
 import jax
@@ -407,16 +408,31 @@ def _other_basins(result: FitResult, points, valid, run) -> FitResult:
 MISMATCH_RATIO = 3.0
 
 
-def depth_noise(depth, mask) -> float:
-    """The depth noise of images, independent of any model: the robust
-    (MAD) spread of second differences ``z[i-1] - 2 z[i] + z[i+1]`` along
-    rows and columns over triples of ``mask``ed pixels, divided by
-    ``sqrt(6)``. A smooth surface adds its curvature at the pixel scale, so
-    this errs high. ``nan`` with fewer than 30 triples."""
+# depth_noise's robust scale: it starts from the NOISE_QUANTILE quantile of
+# the second differences' magnitudes and then takes the MAD of those within
+# NOISE_CUT of its estimate (but never fewer than the NOISE_FLOOR smallest),
+# until it settles. A MAD of all of them is the outliers' spread once most
+# triples hold one: with 30% of the returns at a wrong depth only a third
+# of the triples are clean (0.7 ** 3), and a wrong fit to a pipe elbow's
+# segment, which took nearly all returns as inliers, saw a "noise" of
+# 0.09 m where it is 0.0024 m, so its residual scale of 0.07 m passed for
+# one that explains the data. (The floor: quantised depths put a tenth of
+# the second differences at exactly zero, and without it the window
+# closed in on them.)
+NOISE_QUANTILE = 0.1
+NOISE_FLOOR = 0.2
+NOISE_CUT = 3.5
+NOISE_MIN_TRIPLES = 30
+
+
+def second_differences(depth, mask) -> np.ndarray:
+    """``|z[i-1] - 2 z[i] + z[i+1]|`` along the rows and the columns of images
+    ``depth`` (``(..., H, W)``), over the triples of ``mask``ed pixels whose
+    depths are finite (float64; empty for flat rays, which have no images)."""
     m = np.asarray(mask, bool)
     z = np.asarray(depth)
     if z.ndim < 2:
-        return math.nan
+        return np.zeros(0)
     parts = []
     for axis in (-1, -2):
         a, b = np.moveaxis(z, axis, -1), np.moveaxis(m, axis, -1)
@@ -424,11 +440,40 @@ def depth_noise(depth, mask) -> float:
         ok = b[..., :-2] & b[..., 1:-1] & b[..., 2:]
         lo, mid, hi = (a[..., k : a.shape[-1] - 2 + k][ok].astype(np.float64) for k in range(3))
         d2 = lo - 2 * mid + hi
-        parts.append(d2[np.isfinite(d2)])
-    d2 = np.concatenate(parts)
-    if d2.size < 30:
+        parts.append(np.abs(d2[np.isfinite(d2)]))
+    return np.concatenate(parts)
+
+
+def robust_noise_scale(d2) -> float:
+    """The standard deviation ``sigma`` of the Gaussian noise behind second
+    differences ``d2`` (each ``N(0, 6 sigma^2)``) among outliers spread far
+    wider: from the :data:`NOISE_QUANTILE` quantile of ``|d2|``, then the MAD
+    of the ``|d2|`` within :data:`NOISE_CUT` estimates (or the
+    :data:`NOISE_FLOOR` smallest, if more), until it changes by under 0.1%.
+    On clean data that is the MAD; it holds while the clean values
+    outnumber the outliers' near zero. ``nan`` with fewer than
+    :data:`NOISE_MIN_TRIPLES` values or a zero estimate."""
+    a = np.abs(np.asarray(d2, np.float64))
+    if a.size < NOISE_MIN_TRIPLES:
         return math.nan
-    return float(1.4826 * np.median(np.abs(d2)) / math.sqrt(6))
+    unit = math.sqrt(6)  # the spread of z[i-1] - 2 z[i] + z[i+1] over sigma
+    floor = float(np.quantile(a, NOISE_FLOOR))
+    # |N(0, 1)|'s NOISE_QUANTILE quantile is Phi^-1((1 + q) / 2).
+    s = float(np.quantile(a, NOISE_QUANTILE)) / (unit * NormalDist().inv_cdf(0.5 + NOISE_QUANTILE / 2))
+    for _ in range(100):
+        last = s
+        s = 1.4826 * float(np.median(a[a <= max(NOISE_CUT * unit * s, floor)])) / unit
+        if abs(s - last) <= 1e-3 * last:
+            break
+    return s if s > 0 else math.nan
+
+
+def depth_noise(depth, mask) -> float:
+    """The depth noise of images, independent of any model: the
+    :func:`robust_noise_scale` of the :func:`second_differences` over triples
+    of ``mask``ed pixels. A smooth surface adds its curvature at the pixel
+    scale, so this errs high. ``nan`` with fewer than 30 triples."""
+    return robust_noise_scale(second_differences(depth, mask))
 
 
 def _mismatched(result: FitResult, depth) -> bool:
