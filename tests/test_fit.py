@@ -42,14 +42,15 @@ SHARED_F32 = pytest.mark.xdist_group("float32-80x60")
 
 
 @SHARED_F32
-@pytest.mark.parametrize("seed, model", [(0, "circular"), (4, "elliptical")])
-def test_fit_recovers_a_random_scan_without_a_start(seed, model):
+@pytest.mark.parametrize("seed, model, speckles", [(0, "circular", False), (4, "elliptical", False),
+                                                   (0, "circular", True)])
+def test_fit_recovers_a_random_scan_without_a_start(seed, model, speckles):
     scan = data_synth.synth("random", seed=seed)  # 80x60, Gaussian noise 1 mm
     assert not scan.truth.is_segment
     o, d = scan.rays()
     # float32, JAX's default (the test session has x64 on, so say it).
     res = torusfit.fit(o.astype(jnp.float32), d.astype(jnp.float32),
-                       np.asarray(scan.depth, np.float32), model=model)
+                       np.asarray(scan.depth, np.float32), model=model, remove_speckles=speckles)
     assert res.torus.center.dtype == jnp.float32
     assert bool(res.converged), res.message
     err = _errors(res, scan.truth)
@@ -170,7 +171,8 @@ def test_bad_input_raises_before_tracing():
     for kwargs, word in [(dict(model="square"), "model"), (dict(loss="l1"), "loss"),
                          (dict(solver="bfgs"), "solver"), (dict(backend="scipy"), "backend"),
                          (dict(backend="jaxopt", solver="dogleg"), "jaxopt"),
-                         (dict(max_steps=0), "max_steps"), (dict(remove_planes="no"), "remove_planes")]:
+                         (dict(max_steps=0), "max_steps"), (dict(remove_planes="no"), "remove_planes"),
+                         (dict(remove_speckles=1), "remove_speckles")]:
         with pytest.raises(ValueError, match=word):
             torusfit.fit(o, d, np.ones((20, 30)), **kwargs)
     with pytest.raises(ValueError, match="init"):
@@ -584,6 +586,68 @@ def test_a_wrong_fit_that_takes_the_outliers_as_inliers_does_not_explain_the_dat
     for ratio, flagged in ((10.0, True), (1.5, False)):
         fit = SimpleNamespace(inliers=valid, scale=ratio * noise)
         assert _mismatched(fit, depth) == flagged, (ratio, MISMATCH_RATIO)
+
+
+def test_speckles_are_the_returns_off_their_neighbours_lines():
+    # A tilted, curved surface (its depth changes by 30 noise sigmas a
+    # pixel, so only the pairs' midpoints follow it), a line of returns one
+    # pixel wide beside it, and 30% of the surface's returns at a wrong depth
+    # (0.5-1.5 times the true one).
+    from torusfit._fit._api import speckles
+
+    rng = np.random.default_rng(5)
+    H, W, sigma = 60, 80, 0.001
+    rows, cols = np.mgrid[:H, :W]
+    depth = 1.0 + 0.03 * cols + 2e-5 * (rows - 30) ** 2 + sigma * rng.normal(size=(H, W))
+    depth[:, 60:] = np.nan
+    depth[10:50, 70] = 2.0 + 0.01 * np.arange(40)  # the line, alone in the no-return part
+    surface = np.isfinite(depth) & (cols < 60)
+    clean = depth.copy()
+    bad = surface & (rng.random((H, W)) < 0.3)
+    depth[bad] *= rng.uniform(0.5, 1.5, bad.sum())
+    valid = np.isfinite(depth)
+    got = speckles(depth, valid)
+    assert not np.any(got & ~valid)
+    assert np.sum(got & bad) >= 0.95 * np.sum(bad), (np.sum(got & bad), np.sum(bad))
+    # Good returns go only where no pair of their neighbours is good: a
+    # sixth of them at 30% outliers (0.51 ** 4 inside, more at the edges).
+    good = surface & ~bad
+    assert np.sum(got & good) <= 0.15 * np.sum(good), (np.sum(got & good), np.sum(good))
+    assert not np.any(got[11:49, 70])  # the line's inner returns stay
+    # Without the outliers almost nothing goes (the 1% at 6 sigma from all
+    # pairs: none here); a stack of several views is checked image by image.
+    assert np.sum(speckles(clean, np.isfinite(clean))) <= 0.01 * np.sum(surface)
+    two = np.stack([depth, clean])
+    np.testing.assert_array_equal(speckles(two, np.isfinite(two)), np.stack([got, speckles(clean, np.isfinite(clean))]))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_swapped_torus_passes_through_a_fat_toruss_patch_by_its_hole(seed):
+    # A fat torus (r1 / R 0.85) seen about its hole curves like a thin one
+    # seen from its inner side, the two curvatures swapped (the pipe-elbow
+    # segments fitted 3 to 6 times too fat): the swapped torus meets that
+    # patch (+-25 degrees around the axis, +-30 around the inner equator)
+    # within a fraction of the hole's radius, at any pose.
+    from torusfit._fit._api import _swapped
+
+    rng = np.random.default_rng(seed)
+    Rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    shift = rng.normal(size=3)
+    R, r = 1.0, 0.85
+    phi, v = np.meshgrid(np.radians(np.linspace(-25, 25, 21)), np.pi + np.radians(np.linspace(-30, 30, 21)))
+    rho = R + r * np.cos(v)
+    local = np.stack([rho * np.cos(phi), rho * np.sin(phi), r * np.sin(v)], -1).reshape(-1, 3)
+    P = local @ Rot.T + shift
+    fat = Torus(shift, Rot[:, 2], R, r, r)
+    thin = _swapped(fat, Rot[:, 0])
+    C, A = np.asarray(thin.center), np.asarray(thin.axis)
+    rel = P - C
+    y = rel @ A
+    dist = np.hypot(np.linalg.norm(rel - np.outer(y, A), axis=1) - float(thin.R), y) - float(thin.r1)
+    hole = R - r
+    assert np.median(np.abs(dist)) < 0.01 * hole and np.max(np.abs(dist)) < 0.15 * hole
+    assert float(thin.r1) < 0.25 * float(thin.R)  # thin indeed
+    np.testing.assert_allclose(abs(A @ Rot[:, 1]), 1, atol=1e-6)  # the axis: A x u
 
 
 def test_valid_measurements_need_a_positive_depth_and_a_finite_nonzero_ray():

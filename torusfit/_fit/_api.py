@@ -34,7 +34,7 @@ class FitWarning(UserWarning):
     """A fit finished without converging (the result says why)."""
 
 
-def _check_options(model, loss, solver, backend, max_steps, remove_planes=True):
+def _check_options(model, loss, solver, backend, max_steps, remove_planes=True, remove_speckles=False):
     for name, value, allowed in (
         ("model", model, MODELS),
         ("loss", loss, LOSSES),
@@ -47,8 +47,9 @@ def _check_options(model, loss, solver, backend, max_steps, remove_planes=True):
         raise ValueError("the jaxopt backend has only solver='levenberg-marquardt'")
     if not (isinstance(max_steps, int) and max_steps > 0):
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
-    if not isinstance(remove_planes, bool):
-        raise ValueError(f"remove_planes must be True or False, got {remove_planes!r}")
+    for name, value in (("remove_planes", remove_planes), ("remove_speckles", remove_speckles)):
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be True or False, got {value!r}")
 
 
 def _dtype(*xs):
@@ -186,6 +187,57 @@ def _set_planes_aside(points, valid, sample, normals, has_normal, ranges=None, i
         return valid, has_normal
     keep = ~on_plane
     return valid & keep, np.asarray(has_normal) & keep.reshape(-1)[sample]
+
+
+# A return is a speckle where it lies off the straight line through each
+# complete pair of its opposite neighbours (along the row, the column and
+# both diagonals) by more than SPECKLE_SIGMAS times the noise of that
+# distance, or where it has no complete pair: an isolated wrong depth, a
+# flying pixel beyond a silhouette. On full pipe elbows (Kinect noise,
+# flying pixels, 10-30% outliers) the flying pixels behind the silhouette
+# drew the fit to a tube up to 13% too wide (5 of 120 fresh scans failed on
+# r1; 2 with them left out: fit(remove_speckles=True)). The pairs keep a line of returns one pixel wide
+# (the pair along it) and steep surfaces (a pair's midpoint follows the
+# slope). If fewer than SPECKLE_KEEP of an image's returns would stay (sparse
+# returns), only those off every complete pair go.
+SPECKLE_SIGMAS = 6.0
+SPECKLE_KEEP = 0.25
+_PAIRS = ((0, 1), (1, 0), (1, 1), (1, -1))  # (row, column) steps
+
+
+def speckles(depth, valid) -> np.ndarray:
+    """Which of the ``valid`` returns of images ``depth`` (``(..., H, W)``)
+    are speckles (see :data:`SPECKLE_SIGMAS`), with the noise of each image
+    from :func:`depth_noise` over its returns; none of an image whose noise
+    cannot be told."""
+    z = np.where(valid, depth, np.nan).astype(np.float64)
+    v = np.asarray(valid, bool)
+    out = np.zeros(v.shape, bool)
+    images, masks, flags = (x.reshape((-1,) + v.shape[-2:]) for x in (z, v, out))
+    for img, ok, flag in zip(images, masks, flags):
+        rows, cols = np.nonzero(ok)
+        if rows.size == 0:
+            continue
+        box = (slice(rows.min(), rows.max() + 1), slice(cols.min(), cols.max() + 1))
+        noise = depth_noise(img[box], ok[box])
+        if not np.isfinite(noise):
+            continue
+        zp = np.pad(img[box], 1, constant_values=np.nan)
+        H, W = zp.shape[0] - 2, zp.shape[1] - 2
+        mid = zp[1:-1, 1:-1]
+        # z - (z_before + z_after) / 2 = -d2 / 2: spread sqrt(6) / 2 sigma.
+        off = np.stack([mid - 0.5 * (zp[1 - dr : 1 - dr + H, 1 - dc : 1 - dc + W]
+                                     + zp[1 + dr : 1 + dr + H, 1 + dc : 1 + dc + W]) for dr, dc in _PAIRS])
+        complete = np.isfinite(off)
+        on_line = complete & (np.abs(np.where(complete, off, 0)) <= SPECKLE_SIGMAS * 0.5 * math.sqrt(6) * noise)
+        here = ok[box]
+        off_line = here & complete.any(0) & ~on_line.any(0)
+        unchecked = here & ~complete.any(0)
+        bad = off_line | unchecked
+        if np.sum(here & ~bad) < SPECKLE_KEEP * np.sum(here):
+            bad = off_line
+        flag[box] = bad
+    return out
 
 
 # Pixels of an image at which the automatic start and the plane finder get
@@ -358,7 +410,32 @@ def _stderr_distance(a: FitResult, b: FitResult) -> float:
         return float(np.max(np.abs(diffs / scales)))
 
 
-def _other_basins(result: FitResult, points, valid, run) -> FitResult:
+# On a short arc a fat torus seen near its hole mimics a thin tube: its
+# ring curves like the tube's section (radius R - r1 there) and its section
+# like the tube's bend, so with the axis some 80 degrees off it fits the
+# patch nearly as well. With speckles left out, fits of pipe-elbow segments
+# 3 to 6 times too fat (r1 / R 0.81-0.87; pipe elbows have 0.2-0.5) passed
+# at 1.6 times the noise, and fresh starts found the same. Where a fit has r1 > FAT_RATIO R
+# and its inliers lie to one side of its axis, it is repeated from the thin
+# torus with the two curvatures swapped (:func:`_swapped`), and the one of
+# least robust cost kept.
+FAT_RATIO = 0.6
+
+
+def _swapped(torus: Torus, u) -> Torus:
+    """The thin torus whose inner side curves as a fat ``torus`` does about
+    its hole towards the unit radial direction ``u``, the two curvatures
+    swapped: its spine is the fat section's circle there, widened by the
+    hole (centre ``C + R u``, axis ``A x u``, radius ``R``), and its tube
+    radius the hole's, ``R - r1`` (the fat ring's radius of curvature at its
+    inner equator)."""
+    C, A = (np.asarray(x, np.float64) for x in (torus.center, torus.axis))
+    axis = np.cross(A / np.linalg.norm(A), u)
+    R, r = float(torus.R), float(torus.R) - float(torus.r1)
+    return Torus(C + R * u, axis / np.linalg.norm(axis), R, r, r)
+
+
+def _other_basins(result: FitResult, points, valid, run, swapped=False) -> FitResult:
     """On a short arc of the ring the robust cost has several minima along
     the ring's curvature (``R`` against the centre's distance from the arc).
     Where the inliers cover less than ``ARC_RETRY`` of the ring and the
@@ -369,13 +446,28 @@ def _other_basins(result: FitResult, points, valid, run) -> FitResult:
     explains the data about as well (:data:`AMBIGUOUS_CHI2`) but lies far
     from it (:data:`AMBIGUOUS_SIGMAS`), the kept fit is flagged
     ``FLAG_AMBIGUOUS`` and does not count as converged: its standard errors
-    describe one minimum, not the data's ambiguity. ``run(start)`` fits from
-    a start; ``points`` are the measurements' 3-D points and ``valid`` which
-    of them were fitted (flat)."""
+    describe one minimum, not the data's ambiguity. Before that, a fit
+    with ``r1 > FAT_RATIO R`` gives way to the fit from its
+    :func:`_swapped` start where that one converges at a lower robust cost
+    (``swapped``: ``result`` came from such a start). ``run(start)`` fits
+    from a start; ``points`` are the measurements' 3-D points and ``valid``
+    which of them were fitted (flat)."""
     torus = result.torus
     inl = np.asarray(result.inliers).reshape(-1)
     if not bool(np.all(np.isfinite(np.asarray(torus.center)))) or inl.sum() < MIN_VALID:
         return result
+    dtype = np.asarray(torus.R).dtype
+    if not swapped and float(torus.r1) > FAT_RATIO * float(torus.R):
+        # (Not only on short arcs: the patch about a fat torus's narrow hole
+        # spans most of the sectors around its axis.)
+        _, u = _arc(torus, points[inl])
+        if np.any(u):
+            thin = run(jax.tree.map(lambda x: jnp.asarray(x, dtype), _swapped(torus, u)))
+            scale = min(float(result.scale), float(thin.scale))
+            n_valid = int(np.sum(valid))
+            if (bool(thin.converged) and np.isfinite(scale) and scale > 0
+                    and _robust_cost(thin, scale, n_valid) < _robust_cost(result, scale, n_valid)):
+                return _other_basins(thin, points, valid, run, swapped=True)
     se_R = float(result.stderr[result.names.index("R")])
     if not se_R > ARC_RETRY_STDERR * float(torus.R):  # (a NaN error: no retry either)
         return result
@@ -384,7 +476,6 @@ def _other_basins(result: FitResult, points, valid, run) -> FitResult:
         return result
     C, R = np.asarray(torus.center, np.float64), float(torus.R)
     spine = C + R * u
-    dtype = np.asarray(torus.R).dtype
     candidates = [result]
     for f in ARC_RADII:
         start = Torus(spine - f * R * u, torus.axis, f * R, torus.r1, torus.r2)
@@ -423,6 +514,7 @@ NOISE_QUANTILE = 0.1
 NOISE_FLOOR = 0.2
 NOISE_CUT = 3.5
 NOISE_MIN_TRIPLES = 30
+NOISE_MAX_TRIPLES = 16384
 
 
 def second_differences(depth, mask) -> np.ndarray:
@@ -456,6 +548,9 @@ def robust_noise_scale(d2) -> float:
     a = np.abs(np.asarray(d2, np.float64))
     if a.size < NOISE_MIN_TRIPLES:
         return math.nan
+    # An evenly strided subset of a large image's: 6.6 against 1.4 ms on the
+    # 90k second differences of a 640x480 elbow, the scale within 1%.
+    a = a[:: -(-a.size // NOISE_MAX_TRIPLES)]
     unit = math.sqrt(6)  # the spread of z[i-1] - 2 z[i] + z[i+1] over sigma
     floor = float(np.quantile(a, NOISE_FLOOR))
     # |N(0, 1)|'s NOISE_QUANTILE quantile is Phi^-1((1 + q) / 2).
@@ -557,6 +652,7 @@ def fit(
     key=None,
     devices=None,
     remove_planes: bool = True,
+    remove_speckles: bool = False,
 ) -> FitResult:
     """Fit a torus to depth measurements along rays.
 
@@ -604,6 +700,14 @@ def fit(
             least 100 other pixels beside them; see
             :mod:`torusfit._fit._planes`) before the start and the fit; their
             ``inliers`` are False. A torus alone is never taken for a plane.
+        remove_speckles: leave out of the fits the returns of images
+            (``(H, W)`` or ``(V, H, W)`` depth) that lie off the surface
+            through their neighbours (:func:`speckles`: isolated wrong
+            depths, flying pixels at a silhouette); their ``inliers`` are
+            False. Off by default: it also drops returns at the silhouette,
+            which carry the tube radius (on clean scans the errors grew to
+            1.5-2.2 times the Cramer-Rao bound), but with flying pixels it
+            keeps them from widening the tube.
 
     Returns:
         A :class:`FitResult`, in the units of the input. If the fit does not
@@ -615,9 +719,19 @@ def fit(
             than 50 valid values (checked before any tracing).
     """
     start_time = time.perf_counter()
-    _check_options(model, loss, solver, backend, max_steps, remove_planes)
+    _check_options(model, loss, solver, backend, max_steps, remove_planes, remove_speckles)
     o, d, depth = _rays(origins, directions, depth)
     valid = _valid(o, d, depth)
+    # The start and the plane finder see every return; the fits leave out
+    # the speckles (without those of a small torus, the start failed).
+    speckle = speckles(depth, valid) if remove_speckles and depth.ndim >= 2 else np.zeros(valid.shape, bool)
+
+    def fitted(valid):
+        """The returns the least-squares stages fit: ``valid`` without the
+        speckles (all of ``valid`` where too few would remain)."""
+        kept = valid & ~speckle
+        return kept if kept.sum() >= MIN_VALID else valid
+
     key = jax.random.key(0) if key is None else key
     k_init, k_fit = jax.random.split(key)
     # Normals (for the start and the plane finder) at a sample of the pixels
@@ -650,15 +764,16 @@ def fit(
     start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
+    fit_valid = fitted(valid)
     run = functools.partial(
-        _run_core, flat, valid.reshape(-1), key=k_fit, loss_scale=loss_scale, devices=devices,
+        _run_core, flat, fit_valid.reshape(-1), key=k_fit, loss_scale=loss_scale, devices=devices,
         kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
     result = run(start)
     image = depth if depth.ndim >= 2 else None
     if init is None and image is not None:  # an automatic start that does not explain the data: others
         samples = [(sampled, normals, nvalid)] + ([first_sample] if first_sample is not None else [])
-        result, degenerate, mismatch = _restarts(result, degenerate, depth, valid, run, samples, model,
+        result, degenerate, mismatch = _restarts(result, degenerate, depth, fit_valid, run, samples, model,
                                                  jax.random.fold_in(k_init, 1))
     else:
         mismatch = image is not None and _mismatched(result, image)
@@ -670,13 +785,13 @@ def fit(
     sound = bool(result.converged) and not degenerate and not mismatch
     if (aside.any() and sound
             and _explained_fraction(result.torus, result.scale, *(x[aside] for x in flat)) > PLANE_EXPLAINED):
-        valid = all_valid
-        run = functools.partial(run.func, flat, valid.reshape(-1), **run.keywords)
+        fit_valid = fitted(all_valid)
+        run = functools.partial(run.func, flat, fit_valid.reshape(-1), **run.keywords)
         first_steps = result.iterations
         result = run(result.torus)
         result = eqx.tree_at(lambda r: r.iterations, result, result.iterations + first_steps)
     if init is None:  # an automatic start: on a short arc, three more
-        result = _other_basins(result, points.reshape(-1, 3), valid.reshape(-1), run)
+        result = _other_basins(result, points.reshape(-1, 3), fit_valid.reshape(-1), run)
     return _finish(result, degenerate, start_time, depth.shape, image, mismatch if result is checked else None)
 
 
