@@ -548,8 +548,8 @@ def robust_noise_scale(d2) -> float:
     a = np.abs(np.asarray(d2, np.float64))
     if a.size < NOISE_MIN_TRIPLES:
         return math.nan
-    # An evenly strided subset of a large image's: 6.6 against 1.4 ms on the
-    # 90k second differences of a 640x480 elbow, the scale within 1%.
+    # An evenly strided subset of a large image's: 1.0 against 5.4 ms on
+    # 90k values (a 640x480 elbow's), the scale within 1%.
     a = a[:: -(-a.size // NOISE_MAX_TRIPLES)]
     unit = math.sqrt(6)  # the spread of z[i-1] - 2 z[i] + z[i+1] over sigma
     floor = float(np.quantile(a, NOISE_FLOOR))
