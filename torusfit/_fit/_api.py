@@ -196,10 +196,11 @@ def _set_planes_aside(points, valid, sample, normals, has_normal, ranges=None, i
 # flying pixel beyond a silhouette. On full pipe elbows (Kinect noise,
 # flying pixels, 10-30% outliers) the flying pixels behind the silhouette
 # drew the fit to a tube up to 13% too wide (5 of 120 fresh scans failed on
-# r1; 2 with them left out: fit(remove_speckles=True)). The pairs keep a line of returns one pixel wide
-# (the pair along it) and steep surfaces (a pair's midpoint follows the
-# slope). If fewer than SPECKLE_KEEP of an image's returns would stay (sparse
-# returns), only those off every complete pair go.
+# r1; 2 with them left out: fit(remove_speckles=True)). The pairs keep a
+# line of returns one pixel wide (the pair along it) and steep surfaces (a
+# pair's midpoint follows the slope). If fewer than SPECKLE_KEEP of an
+# image's returns would stay (sparse returns), only those off every
+# complete pair go.
 SPECKLE_SIGMAS = 6.0
 SPECKLE_KEEP = 0.25
 _PAIRS = ((0, 1), (1, 0), (1, 1), (1, -1))  # (row, column) steps
@@ -415,10 +416,10 @@ def _stderr_distance(a: FitResult, b: FitResult) -> float:
 # like the tube's bend, so with the axis some 80 degrees off it fits the
 # patch nearly as well. With speckles left out, fits of pipe-elbow segments
 # 3 to 6 times too fat (r1 / R 0.81-0.87; pipe elbows have 0.2-0.5) passed
-# at 1.6 times the noise, and fresh starts found the same. Where a fit has r1 > FAT_RATIO R
-# and its inliers lie to one side of its axis, it is repeated from the thin
-# torus with the two curvatures swapped (:func:`_swapped`), and the one of
-# least robust cost kept.
+# at 1.6 times the noise, and fresh starts found the same. Where a fit has
+# FAT_RATIO R < r1 < R and its inliers lie to one side of its axis, it is
+# repeated from the thin torus with the two curvatures swapped
+# (:func:`_swapped`), and the one of least robust cost kept.
 FAT_RATIO = 0.6
 
 
@@ -447,7 +448,7 @@ def _other_basins(result: FitResult, points, valid, run, swapped=False) -> FitRe
     from it (:data:`AMBIGUOUS_SIGMAS`), the kept fit is flagged
     ``FLAG_AMBIGUOUS`` and does not count as converged: its standard errors
     describe one minimum, not the data's ambiguity. Before that, a fit
-    with ``r1 > FAT_RATIO R`` gives way to the fit from its
+    with ``FAT_RATIO R < r1 < R`` gives way to the fit from its
     :func:`_swapped` start where that one converges at a lower robust cost
     (``swapped``: ``result`` came from such a start). ``run(start)`` fits
     from a start; ``points`` are the measurements' 3-D points and ``valid``
@@ -457,7 +458,7 @@ def _other_basins(result: FitResult, points, valid, run, swapped=False) -> FitRe
     if not bool(np.all(np.isfinite(np.asarray(torus.center)))) or inl.sum() < MIN_VALID:
         return result
     dtype = np.asarray(torus.R).dtype
-    if not swapped and float(torus.r1) > FAT_RATIO * float(torus.R):
+    if not swapped and FAT_RATIO * float(torus.R) < float(torus.r1) < float(torus.R):
         # (Not only on short arcs: the patch about a fat torus's narrow hole
         # spans most of the sectors around its axis.)
         _, u = _arc(torus, points[inl])
