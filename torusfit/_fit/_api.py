@@ -209,8 +209,8 @@ _PAIRS = ((0, 1), (1, 0), (1, 1), (1, -1))  # (row, column) steps
 def speckles(depth, valid) -> np.ndarray:
     """Which of the ``valid`` returns of images ``depth`` (``(..., H, W)``)
     are speckles (see :data:`SPECKLE_SIGMAS`), with the noise of each image
-    from :func:`depth_noise` over its returns; none of an image whose noise
-    cannot be told."""
+    that :func:`depth_noise` gives over its returns; none of an image whose
+    noise cannot be told."""
     z = np.where(valid, depth, np.nan).astype(np.float64)
     v = np.asarray(valid, bool)
     out = np.zeros(v.shape, bool)
@@ -220,9 +220,6 @@ def speckles(depth, valid) -> np.ndarray:
         if rows.size == 0:
             continue
         box = (slice(rows.min(), rows.max() + 1), slice(cols.min(), cols.max() + 1))
-        noise = depth_noise(img[box], ok[box])
-        if not np.isfinite(noise):
-            continue
         zp = np.pad(img[box], 1, constant_values=np.nan)
         H, W = zp.shape[0] - 2, zp.shape[1] - 2
         mid = zp[1:-1, 1:-1]
@@ -230,6 +227,10 @@ def speckles(depth, valid) -> np.ndarray:
         off = np.stack([mid - 0.5 * (zp[1 - dr : 1 - dr + H, 1 - dc : 1 - dc + W]
                                      + zp[1 + dr : 1 + dr + H, 1 + dc : 1 + dc + W]) for dr, dc in _PAIRS])
         complete = np.isfinite(off)
+        # The row and column pairs are depth_noise's triples.
+        noise = robust_noise_scale(2 * off[:2][complete[:2]])
+        if not np.isfinite(noise):
+            continue
         on_line = complete & (np.abs(np.where(complete, off, 0)) <= SPECKLE_SIGMAS * 0.5 * math.sqrt(6) * noise)
         here = ok[box]
         off_line = here & complete.any(0) & ~on_line.any(0)
@@ -725,11 +726,13 @@ def fit(
     valid = _valid(o, d, depth)
     # The start and the plane finder see every return; the fits leave out
     # the speckles (without those of a small torus, the start failed).
-    speckle = speckles(depth, valid) if remove_speckles and depth.ndim >= 2 else np.zeros(valid.shape, bool)
+    speckle = speckles(depth, valid) if remove_speckles and depth.ndim >= 2 else None
 
     def fitted(valid):
         """The returns the least-squares stages fit: ``valid`` without the
         speckles (all of ``valid`` where too few would remain)."""
+        if speckle is None:
+            return valid
         kept = valid & ~speckle
         return kept if kept.sum() >= MIN_VALID else valid
 
