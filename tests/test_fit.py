@@ -172,9 +172,19 @@ def test_bad_input_raises_before_tracing():
                          (dict(solver="bfgs"), "solver"), (dict(backend="scipy"), "backend"),
                          (dict(backend="jaxopt", solver="dogleg"), "jaxopt"),
                          (dict(max_steps=0), "max_steps"), (dict(remove_planes="no"), "remove_planes"),
-                         (dict(remove_speckles=1), "remove_speckles")]:
+                         (dict(remove_speckles=1), "remove_speckles"), (dict(loss_scale=0.0), "loss_scale"),
+                         (dict(loss_scale=-1.0), "loss_scale"), (dict(loss_scale=np.nan), "loss_scale"),
+                         (dict(loss_scale="1"), "loss_scale"), (dict(key="seed"), "key"),
+                         (dict(devices="cpu"), "devices")]:
         with pytest.raises(ValueError, match=word):
             torusfit.fit(o, d, np.ones((20, 30)), **kwargs)
+    with pytest.raises(ValueError, match="loss_scale"):
+        torusfit.fit_points(np.zeros((100, 3)), loss_scale=-1.0)
+    # Nested lists reach the same checks as arrays.
+    with pytest.raises(ValueError, match="at least 50"):
+        torusfit.fit(o.tolist(), d.tolist(), few.tolist())
+    with pytest.raises(TypeError, match="Scan"):
+        torusfit.fit_scan(few)
     with pytest.raises(ValueError, match="init"):
         torusfit.fit(o, d, np.ones((20, 30)), init="torus")
     with pytest.raises(ValueError, match="points"):
@@ -185,6 +195,18 @@ def test_bad_input_raises_before_tracing():
     with pytest.raises(ValueError, match="coarse"):
         torusfit.fit_core((jnp.zeros((60, 3)), jnp.ones((60, 3)), jnp.ones(60)), jnp.ones(60, bool),
                           Torus.circular([0.0, 0, 0], [0, 0, 1.0], 1.0, 0.2), jax.random.key(0), coarse=0)
+
+
+def test_an_int_key_is_a_seed():
+    from torusfit._fit._api import _key
+
+    same = lambda a, b: np.array_equal(jax.random.key_data(a), jax.random.key_data(b))  # noqa: E731
+    assert same(_key(7), jax.random.key(7)) and same(_key(np.int64(7)), jax.random.key(7))
+    assert same(_key(None), jax.random.key(0))
+    k = jax.random.key(1)
+    assert _key(k) is k
+    with pytest.raises(ValueError, match="key"):
+        _key(True)
 
 
 def _small_problem(dtype, seed=3):

@@ -221,6 +221,15 @@ def test_bad_shapes_raise():
         Torus(np.zeros(2), np.array([0, 0, 1.0]), 1.0, 0.1, 0.1)
 
 
+def test_nested_lists_are_rays_too():
+    T = _torus(np.float64)
+    o, d = [[-5.0, 0.0, 0.0], [-5.0, 0.0, 2.0]], [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]
+    h, ref = intersect(T, o, d), intersect(T, np.asarray(o), np.asarray(d))
+    assert np.array_equal(np.asarray(h.t), np.asarray(ref.t)) and np.asarray(h.hit).tolist() == [True, False]
+    with pytest.raises(ValueError, match="origins"):
+        intersect(T, [[0.0, 0.0]], [[1.0, 0.0, 0.0]])
+
+
 def test_traced_values_are_not_checked():
     # Under jit the constructor cannot inspect values and must not fail.
     @jax.jit

@@ -415,6 +415,8 @@ def _ray_shape(x):
 
 def _prepare(torus, origins, directions, t_min, t_max, caller):
     """Checked rays and torus fields in one floating dtype, and the broadcast batch shape."""
+    # Nested lists too (JAX's type promotion takes arrays only); a tuple is x/y/z components.
+    origins, directions = (jnp.asarray(x) if isinstance(x, list) else x for x in (origins, directions))
     _check_rays(origins, directions, caller)
     segment = None
     rays = [*origins] if isinstance(origins, tuple) else [origins]

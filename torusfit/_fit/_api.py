@@ -34,7 +34,8 @@ class FitWarning(UserWarning):
     """A fit finished without converging (the result says why)."""
 
 
-def _check_options(model, loss, solver, backend, max_steps, remove_planes=True, remove_speckles=False):
+def _check_options(model, loss, solver, backend, max_steps, remove_planes=True, remove_speckles=False,
+                   loss_scale=None):
     for name, value, allowed in (
         ("model", model, MODELS),
         ("loss", loss, LOSSES),
@@ -50,6 +51,26 @@ def _check_options(model, loss, solver, backend, max_steps, remove_planes=True, 
     for name, value in (("remove_planes", remove_planes), ("remove_speckles", remove_speckles)):
         if not isinstance(value, bool):
             raise ValueError(f"{name} must be True or False, got {value!r}")
+    if loss_scale is not None:
+        try:
+            number = not isinstance(loss_scale, (str, bytes, bool)) and np.ndim(loss_scale) == 0
+            scale = float(loss_scale) if number else math.nan
+        except (TypeError, ValueError):
+            scale = math.nan
+        if not (math.isfinite(scale) and scale > 0):
+            raise ValueError(f"loss_scale must be a positive, finite number or None, got {loss_scale!r}")
+
+
+def _key(key):
+    """A ``jax.random`` key from ``key``: the key itself, an int seed, or
+    ``None`` for ``jax.random.key(0)``."""
+    if key is None:
+        return jax.random.key(0)
+    if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
+        return jax.random.key(int(key))
+    if not hasattr(key, "dtype"):
+        raise ValueError(f"key must be a jax.random key, an int seed or None, got {key!r}")
+    return key
 
 
 def _dtype(*xs):
@@ -62,6 +83,8 @@ def _rays(origins, directions, depth):
     broadcast to ``depth.shape + (3,)``. The preparation before the jitted
     stages runs in NumPy: as eager JAX operations it would compile dozens of
     small programs in a new process and dispatch each one in every fit."""
+    # (Nested lists too: JAX's type promotion takes arrays only.)
+    origins, directions, depth = (x if hasattr(x, "dtype") else np.asarray(x) for x in (origins, directions, depth))
     dt = np.dtype(_dtype(origins, directions, depth))
     depth = np.asarray(depth, dt)
     o, d = np.asarray(origins, dt), np.asarray(directions, dt)
@@ -684,15 +707,16 @@ def fit(
             behind, flying pixels, the rays past the end of a pipe-elbow
             segment) where Huber's still pulls at them with a constant
             force; both are 95% efficient for Gaussian noise.
-        loss_scale: where the loss turns robust, in depth units; ``None``
-            estimates it from the residuals (MAD).
+        loss_scale: where the loss turns robust, in depth units (a positive
+            number); ``None`` estimates it from the residuals (MAD).
         solver: ``"levenberg-marquardt"``, ``"dogleg"`` or ``"gauss-newton"``
             (optimistix).
         backend: ``"optimistix"`` or ``"jaxopt"`` (Levenberg-Marquardt only;
             jaxopt is unmaintained).
         max_steps: solver steps per stage.
-        key: a ``jax.random`` key (subsamples of the start and of the coarse
-            stage); default ``jax.random.key(0)``: results are reproducible.
+        key: a ``jax.random`` key or an int seed (subsamples of the start and
+            of the coarse stage); default ``jax.random.key(0)``: results are
+            reproducible.
         devices: the devices the rays are split over for the least-squares
             stages (a 1-D ``jax.sharding`` mesh; default ``jax.devices()``,
             see :mod:`torusfit._sharding`); results equal the single-device
@@ -721,7 +745,8 @@ def fit(
             than 50 valid values (checked before any tracing).
     """
     start_time = time.perf_counter()
-    _check_options(model, loss, solver, backend, max_steps, remove_planes, remove_speckles)
+    _check_options(model, loss, solver, backend, max_steps, remove_planes, remove_speckles, loss_scale)
+    ray_mesh(devices)  # (a bad ``devices`` fails here, before any tracing)
     o, d, depth = _rays(origins, directions, depth)
     valid = _valid(o, d, depth)
     # The start and the plane finder see every return; the fits leave out
@@ -736,7 +761,7 @@ def fit(
         kept = valid & ~speckle
         return kept if kept.sum() >= MIN_VALID else valid
 
-    key = jax.random.key(0) if key is None else key
+    key = _key(key)
     k_init, k_fit = jax.random.split(key)
     # Normals (for the start and the plane finder) at a sample of the pixels
     # of one image, at all pixels of several views, from neighbours for flat rays.
@@ -834,7 +859,9 @@ def fit_points(
             50 finite normals at finite points; bad options.
     """
     start_time = time.perf_counter()
-    _check_options(model, loss, solver, backend, max_steps, remove_planes)
+    _check_options(model, loss, solver, backend, max_steps, remove_planes, loss_scale=loss_scale)
+    ray_mesh(devices)
+    points = points if hasattr(points, "dtype") else np.asarray(points)  # (nested lists too)
     pts = np.asarray(points, np.dtype(_dtype(points)))
     if pts.ndim != 2 or pts.shape[-1] != 3:
         raise ValueError(f"fit_points: points must have shape (N, 3), got {pts.shape}")
@@ -857,7 +884,7 @@ def fit_points(
         valid, nvalid = _set_planes_aside(pts, np.asarray(valid), sample, nrm, nvalid)
         if _undersampled(nvalid, valid):
             sample, sampled, nrm, nvalid = _cloud_sample(pts, valid, normals)
-    key = jax.random.key(0) if key is None else key
+    key = _key(key)
     k_init, k_fit = jax.random.split(key)
     start, degenerate = _start(sampled, nrm, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, pts.dtype), start)
@@ -871,6 +898,8 @@ def fit_points(
 def fit_scan(scan, **kwargs) -> FitResult:
     """Fit a loaded scan (:func:`torusfit.io.load_scan`): its rays and depth,
     z-depth or range as the file says. Keyword arguments as :func:`fit`."""
+    if not (hasattr(scan, "rays") and hasattr(scan, "depth")):
+        raise TypeError(f"fit_scan: expected a torusfit.io.Scan (from torusfit.io.load_scan), got {type(scan).__name__}")
     o, d = scan.rays()
     return fit(o, d, scan.depth, **kwargs)
 
