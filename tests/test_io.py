@@ -285,8 +285,12 @@ def test_bad_png_and_json(tmp_path, segment_scan):
         load_scan(tmp_path / "rgb.png", intrinsics=png.with_suffix(".json"))
     # missing intrinsics
     (tmp_path / "lonely.png").write_bytes(png.read_bytes())
-    with pytest.raises(ValueError, match=r"lonely\.json.*not found"):
+    with pytest.raises(ValueError, match=r"lonely\.json.*not found \(pass intrinsics=\)"):
         load_scan(tmp_path / "lonely.png")
+    with pytest.raises(ValueError, match=r"other\.json: intrinsics JSON not found$"):
+        load_scan(tmp_path / "lonely.png", intrinsics=tmp_path / "other.json")
+    with pytest.raises(ValueError, match=r"nope\.json: fit JSON not found$"):
+        load_fit_record(tmp_path / "nope.json")
     meta = json.loads(png.with_suffix(".json").read_text())
     for key in ("intrinsic_matrix", "width"):
         broken = {k: v for k, v in meta.items() if k != key}

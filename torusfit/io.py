@@ -454,11 +454,11 @@ def _load_npz(path: Path) -> Scan:
 # ---------------------------------------------------------------------------- JSON sidecar
 
 
-def _read_json(path: Path, what: str) -> dict:
+def _read_json(path: Path, what: str, hint: str = "") -> dict:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise _fail(path, None, f"{what} JSON not found (pass intrinsics=)") from None
+        raise _fail(path, None, f"{what} JSON not found{hint}") from None
     except (OSError, UnicodeDecodeError) as e:
         raise _fail(path, None, f"cannot read {what} JSON: {e}") from None
     try:
@@ -580,7 +580,8 @@ def _scan_from_raw(depth_m: np.ndarray, json_path: Path, d: dict, image_path: Pa
 
 def _sidecar(path: Path, intrinsics) -> tuple[Path, dict]:
     json_path = Path(intrinsics) if intrinsics is not None else path.with_suffix(".json")
-    return json_path, _read_json(json_path, "intrinsics")
+    hint = " (pass intrinsics=)" if intrinsics is None else ""
+    return json_path, _read_json(json_path, "intrinsics", hint)
 
 
 def _load_npy(path: Path, intrinsics) -> Scan:
