@@ -486,7 +486,7 @@ def intersect(
             return _sharded_hit(mesh, shape, n, args)
     if n > 2 * _TILE and shared:
         return _tiled_hit(shape, n, args)
-    return _hit(shape, *args)
+    return _hit_jit(shape, *args)
 
 
 # Tiles are multiples of this many rays: XLA's CPU loops over a length that
@@ -600,6 +600,14 @@ def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
     return Hit(t=t, hit=hit, point=jnp.stack(point, -1), normal=jnp.stack(normal, -1))
 
 
+# Called outside any jit, the kernel would run op by op: its ~1,600
+# operations dispatched one at a time, each compiled for its shape (65,536
+# rays: 3.6 s for the first call, then 89 ms a call, against 5 ms jitted).
+_hit_jit = jax.jit(_hit, static_argnums=0)
+# (The same for first_crossing: inside a traced fit it is inlined as before.)
+_first_t_jit = jax.jit(_first_t, static_argnums=(0, 11))
+
+
 def first_crossing(
     torus: Torus,
     origins: Float[ArrayLike, "*rays 3"],
@@ -618,4 +626,4 @@ def first_crossing(
     args, shape, _ = _prepare(torus, origins, directions, t_min, math.inf, "first_crossing")
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
     o, d = _ray_components(o, shape), _ray_components(d, shape)
-    return _first_t(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment, bool(entries_only))
+    return _first_t_jit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment, bool(entries_only))
