@@ -237,5 +237,12 @@ def signed_distance(torus: Torus, points: Float[ArrayLike, "*batch 3"]) -> Float
         torus field with exact, finite first derivatives, also on the surface,
         on the axis and on the tube's centre circle.
     """
+    return _signed_distance(torus, jnp.asarray(points))
+
+
+# Jitted so that a call outside jit compiles once per shape rather than
+# running op by op.
+@jax.jit
+def _signed_distance(torus: Torus, points):
     rho, y = meridian_coordinates(torus, points)
     return ellipse_signed_distance(rho - torus.R, y, torus.r1, torus.r2)
