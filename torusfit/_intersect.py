@@ -602,7 +602,7 @@ def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
 
 # Called outside any jit, the kernel would run op by op: its ~1,600
 # operations dispatched one at a time, each compiled for its shape (65,536
-# rays: 3.6 s for the first call, then 89 ms a call, against 5 ms jitted).
+# rays: 2.8-3.6 s for the first call, then 89-109 ms a call, against 7 ms jitted).
 _hit_jit = jax.jit(_hit, static_argnums=0)
 # (The same for first_crossing: inside a traced fit it is inlined as before.)
 _first_t_jit = jax.jit(_first_t, static_argnums=(0, 11))
