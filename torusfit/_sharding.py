@@ -70,13 +70,13 @@ def use_cpu_devices(n: int | None = None) -> int:
 def ray_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh | None:
     """A 1-D mesh ``("rays",)`` over ``devices`` (default ``jax.devices()``),
     or ``None`` for a single device."""
-    if isinstance(devices, (str, jax.Device)):
+    # (A string or a single device is not a sequence of them, though list() takes it.)
+    listed = None if isinstance(devices, (str, jax.Device)) else list(jax.devices() if devices is None else devices)
+    if listed is None or not all(isinstance(x, jax.Device) for x in listed):
         raise ValueError(f"devices must be a sequence of jax.Device, got {devices!r}")
-    devices = list(jax.devices() if devices is None else devices)
-    if not devices:
+    if not listed:
         raise ValueError("ray_mesh: no devices given")
-    if not all(isinstance(x, jax.Device) for x in devices):
-        raise ValueError(f"devices must be a sequence of jax.Device, got {devices!r}")
+    devices = listed
     if len(devices) == 1:
         return None
     return Mesh(np.asarray(devices), (AXIS,))

@@ -73,6 +73,12 @@ def _key(key):
     return key
 
 
+def _array(x):
+    """``x`` if it is an array (NumPy, JAX), else ``np.asarray(x)``: nested
+    lists too, which JAX's type promotion (:func:`_dtype`) does not take."""
+    return x if hasattr(x, "dtype") else np.asarray(x)
+
+
 def _dtype(*xs):
     dt = jnp.result_type(*xs, jnp.float32)
     return dt if jnp.issubdtype(dt, jnp.floating) else jnp.result_type(float)
@@ -83,8 +89,7 @@ def _rays(origins, directions, depth):
     broadcast to ``depth.shape + (3,)``. The preparation before the jitted
     stages runs in NumPy: as eager JAX operations it would compile dozens of
     small programs in a new process and dispatch each one in every fit."""
-    # (Nested lists too: JAX's type promotion takes arrays only.)
-    origins, directions, depth = (x if hasattr(x, "dtype") else np.asarray(x) for x in (origins, directions, depth))
+    origins, directions, depth = map(_array, (origins, directions, depth))
     dt = np.dtype(_dtype(origins, directions, depth))
     depth = np.asarray(depth, dt)
     o, d = np.asarray(origins, dt), np.asarray(directions, dt)
@@ -861,7 +866,7 @@ def fit_points(
     start_time = time.perf_counter()
     _check_options(model, loss, solver, backend, max_steps, remove_planes, loss_scale=loss_scale)
     ray_mesh(devices)
-    points = points if hasattr(points, "dtype") else np.asarray(points)  # (nested lists too)
+    points = _array(points)
     pts = np.asarray(points, np.dtype(_dtype(points)))
     if pts.ndim != 2 or pts.shape[-1] != 3:
         raise ValueError(f"fit_points: points must have shape (N, 3), got {pts.shape}")
