@@ -53,7 +53,7 @@ COND_LIMIT = 100.0
 # Above this many measurements the first pass runs on this many of them.
 COARSE = 8192
 # The ridge of the Levenberg-Marquardt normal equations, relative to their
-# mean diagonal (see _RidgedCholesky): ~100 float32 epsilons.
+# mean diagonal (see GramDampedNewtonDescent): ~100 float32 epsilons.
 RIDGE = 1e-5
 # Huber's and Cauchy's tuning constants (95% efficiency at the normal).
 _TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
@@ -152,27 +152,50 @@ class NoiseFloorTrustRegion(optx.AbstractSearch):
         return step_size, accept | small | floor, result, _FloorState(inner, floor | settled)
 
 
-class _RidgedCholesky(lx.Cholesky):
-    """Cholesky for the normal equations of the damped Gauss-Newton system
-    ``[J; sqrt(lambda) I] dy = [r; 0]``, with a ridge of ``RIDGE`` of the
-    mean diagonal added, so that the factorisation exists in float32 however
-    small the damping (and the step stays finite on degenerate data).
+class _GramState(eqx.Module):
+    gram: jax.Array
+    grad: jax.Array
 
-    The normal equations square the condition number of ``J``; in the scaled
-    parameters of :func:`_solve` it was at most 90 at the benchmark's
-    solutions (all families), so the step is accurate to about 5e-4 in
-    float32, and a solve's end point (``J^T r = 0``) does not depend on how
-    the steps are solved. Householder QR of the stacked system (LAPACK's
-    ``geqrf`` and the copies of ``J`` it needs) took about 40% of a step on
-    the 640x480 scan; with these normal equations the benchmark's accuracy
-    figures are unchanged."""
 
-    def init(self, operator, options):
-        G = operator.as_matrix()
-        n = G.shape[0]
-        ridge = RIDGE * jnp.trace(G) / n + jnp.finfo(G.dtype).tiny
-        G = G + ridge * jnp.eye(n, dtype=G.dtype)
-        return super().init(lx.TaggedLinearOperator(lx.MatrixLinearOperator(G), lx.positive_semidefinite_tag), options)
+class GramDampedNewtonDescent(optx.AbstractDescent):
+    """Levenberg-Marquardt's damped Gauss-Newton step, ``(J^T J + lambda I
+    + ridge I) dy = -J^T r``, from ``J^T J`` and ``J^T r`` formed once at each
+    accepted point (optimistix's ``DampedNewtonDescent`` with
+    ``lx.Normal(lx.Cholesky())`` forms them again for every trial step, by
+    applying the linearised residuals to the identity and transposing: on
+    49k rays about 3.5 ms a step, as much as the residuals' Jacobian).
+
+    The ridge, ``RIDGE`` of the damped matrix's mean diagonal, lets the
+    factorisation exist in float32 however small the damping (and keeps the
+    step finite on degenerate data). The normal equations square the
+    condition number of ``J``; in the scaled parameters of :func:`_solve` it
+    was at most 90 at the benchmark's solutions (all families), so the step
+    is accurate to about 5e-4 in float32, and a solve's end point (``J^T r =
+    0``) does not depend on how the steps are solved. (Householder QR of the
+    stacked system took about 40% of a step on the 640x480 scan.)"""
+
+    def init(self, y, f_info_struct):
+        p = y.shape[0]
+        return _GramState(jnp.zeros((p, p), y.dtype), jnp.zeros_like(y))
+
+    def query(self, y, f_info, state):
+        del state
+        p = y.shape[0]
+        # The Jacobian's columns, (P, N), from the linearised residuals.
+        cols = jax.vmap(f_info.jac.mv)(jnp.eye(p, dtype=y.dtype))
+        return _GramState(cols @ cols.T, cols @ f_info.residual)
+
+    def step(self, step_size, state):
+        dtype = state.gram.dtype
+        p = state.gram.shape[0]
+        finite = step_size > jnp.finfo(dtype).eps
+        damping = 1 / jnp.where(finite, step_size, 1)
+        G = state.gram + damping * jnp.eye(p, dtype=dtype)
+        ridge = RIDGE * jnp.trace(G) / p + jnp.finfo(dtype).tiny
+        G = G + ridge * jnp.eye(p, dtype=dtype)
+        dy = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(G), state.grad)
+        # (A vanishing trust region is a vanishing step.)
+        return jnp.where(finite, -dy, 0), optx.RESULTS.successful
 
 
 def _ends_at_floor(cls):
@@ -203,11 +226,13 @@ def _solver(name: str, dtype, settle_accepted: bool = False):
     if name in trust_region:
         search = NoiseFloorTrustRegion(rtol, atol, optx.rms_norm, float(jnp.finfo(dtype).eps), _settle(dtype),
                                        settle_accepted)
+        solver = trust_region[name](rtol=rtol, atol=atol, norm=optx.rms_norm)
+        solver = eqx.tree_at(lambda s: s.search, solver, search)
         # Levenberg-Marquardt's damped system by its normal equations (see
-        # _RidgedCholesky); Dogleg's undamped Gauss-Newton point keeps QR.
-        ls = {"linear_solver": lx.Normal(_RidgedCholesky())} if name == "levenberg-marquardt" else {}
-        solver = trust_region[name](rtol=rtol, atol=atol, norm=optx.rms_norm, **ls)
-        return eqx.tree_at(lambda s: s.search, solver, search)
+        # GramDampedNewtonDescent); Dogleg's undamped Gauss-Newton point keeps QR.
+        if name == "levenberg-marquardt":
+            solver = eqx.tree_at(lambda s: s.descent, solver, GramDampedNewtonDescent())
+        return solver
     if name == "gauss-newton":
         return optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.QR())
     raise ValueError(f"solver must be one of {SOLVERS}, got {name!r}")
