@@ -160,10 +160,12 @@ class _GramState(eqx.Module):
 class GramDampedNewtonDescent(optx.AbstractDescent):
     """Levenberg-Marquardt's damped Gauss-Newton step, ``(J^T J + lambda I
     + ridge I) dy = -J^T r``, from ``J^T J`` and ``J^T r`` formed once at each
-    accepted point (optimistix's ``DampedNewtonDescent`` with
-    ``lx.Normal(lx.Cholesky())`` forms them again for every trial step, by
-    applying the linearised residuals to the identity and transposing: on
-    49k rays about 3.5 ms a step, as much as the residuals' Jacobian).
+    accepted point, and a 7x7 (8x8) Cholesky solve for each trial step.
+    (optimistix's ``DampedNewtonDescent`` with ``lx.Normal(lx.Cholesky())``
+    forms them for every trial step, by applying the linearised residuals to
+    the identity and transposing; XLA hoists much of that, and fits ran
+    3-4% faster this way, with the same steps and results.) A vanishing
+    trust region gives a zero step.
 
     The ridge, ``RIDGE`` of the damped matrix's mean diagonal, lets the
     factorisation exist in float32 however small the damping (and keeps the
