@@ -163,9 +163,9 @@ class GramDampedNewtonDescent(optx.AbstractDescent):
     accepted point, and a 7x7 (8x8) Cholesky solve for each trial step.
     (optimistix's ``DampedNewtonDescent`` with ``lx.Normal(lx.Cholesky())``
     forms them for every trial step, by applying the linearised residuals to
-    the identity and transposing; XLA hoists much of that, and fits ran
-    3-4% faster this way, with the same steps and results.) A vanishing
-    trust region gives a zero step.
+    the identity and transposing. Solves alone ran as fast either way, whole
+    fitting cores 3-4% faster this way, with the same steps and results.)
+    A vanishing trust region gives a zero step.
 
     The ridge, ``RIDGE`` of the damped matrix's mean diagonal, lets the
     factorisation exist in float32 however small the damping (and keeps the
