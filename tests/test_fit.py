@@ -364,6 +364,33 @@ def test_coarse_first_pass_reaches_the_full_data_answer():
     assert angle < tol * float(jnp.min(full.stderr[3:5])), angle
 
 
+def test_damped_step_solves_the_stacked_least_squares_problem():
+    # Levenberg-Marquardt's step from the Gram matrix formed at the accepted
+    # point is the least-squares solution of [J; sqrt(lambda + ridge) I] dy =
+    # -[r; 0], here from NumPy's SVD-based lstsq in float64.
+    import lineax as lx
+    import optimistix as optx
+
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(300, 7)) * np.logspace(0, 2, 7)  # unequal column scales
+    r = rng.normal(size=300)
+    y = jnp.zeros(7, jnp.float64)
+    descent = _solve.GramDampedNewtonDescent()
+    f_info = optx.FunctionInfo.ResidualJac(jnp.asarray(r), lx.MatrixLinearOperator(jnp.asarray(J)))
+    state = descent.query(y, f_info, descent.init(y, f_info))
+    for step_size in (1e-4, 1.0, 1e4):
+        dy, result = descent.step(jnp.asarray(step_size, jnp.float64), state)
+        lam = 1 / step_size
+        ridge = _solve.RIDGE * (np.trace(J.T @ J) + 7 * lam) / 7
+        A = np.vstack([J, np.sqrt(lam + ridge) * np.eye(7)])
+        ref = np.linalg.lstsq(A, -np.concatenate([r, np.zeros(7)]), rcond=None)[0]
+        assert result == optx.RESULTS.successful
+        np.testing.assert_allclose(np.asarray(dy), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    # A vanishing trust region is a vanishing step, not NaN.
+    dy, _ = descent.step(jnp.asarray(0.0, jnp.float64), state)
+    assert np.all(np.asarray(dy) == 0)
+
+
 def test_float32_solvers_reach_the_float64_optimum():
     # Each solver in float32, with the trust region that knows float32's
     # noise floor (LM, dogleg) or without one (Gauss-Newton), reaches the
