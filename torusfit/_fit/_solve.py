@@ -192,11 +192,10 @@ class GramDampedNewtonDescent(optx.AbstractDescent):
         p = state.gram.shape[0]
         finite = step_size > jnp.finfo(dtype).eps
         damping = 1 / jnp.where(finite, step_size, 1)
-        G = state.gram + damping * jnp.eye(p, dtype=dtype)
-        ridge = RIDGE * jnp.trace(G) / p + jnp.finfo(dtype).tiny
-        G = G + ridge * jnp.eye(p, dtype=dtype)
+        eye = jnp.eye(p, dtype=dtype)
+        G = state.gram + damping * eye
+        G = G + (RIDGE * jnp.trace(G) / p + jnp.finfo(dtype).tiny) * eye
         dy = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(G), state.grad)
-        # (A vanishing trust region is a vanishing step.)
         return jnp.where(finite, -dy, 0), optx.RESULTS.successful
 
 
