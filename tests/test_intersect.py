@@ -292,10 +292,35 @@ def test_public_api():
     assert torusfit.Hit is not None and callable(torusfit.intersect)
 
 
+@pytest.mark.parametrize("k", [2, 3])
+def test_threaded_parts_match_one_loop(k):
+    # Concrete batches on the CPU run as one part per core, each from its own
+    # thread (the last part overlapping the one before), then joined: the
+    # same hits, bit for bit, as one loop over the whole batch, here with a
+    # shared origin broadcast to an image of rays.
+    from torusfit import _intersect
+
+    h, w = 211, 331  # 69,841 rays: the parts do not divide it
+    rng = np.random.default_rng(5)
+    T = _torus(np.float32, r1=0.3)
+    o = np.array([0.3, -4.0, 1.5], np.float32)
+    d = (rng.normal(size=(h, w, 3)) * 0.3 + [0.0, 1.0, -0.3]).astype(np.float32)
+    args, shape, _ = _intersect._prepare(T, o, d, 0.0, math.inf, "test")
+    n = h * w
+    threaded = _intersect._threaded_hit(shape, n, k, args)
+    one = _intersect._tiled_hit(shape, n, args)
+    assert 0.1 < float(np.mean(one.hit)) < 0.9
+    for name in ("t", "hit", "point", "normal"):
+        a, b = np.asarray(getattr(threaded, name)), np.asarray(getattr(one, name))
+        assert a.shape == b.shape == shape + ((3,) if name in ("point", "normal") else ())
+        np.testing.assert_array_equal(a, b, err_msg=name)
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_tiled_batches_match_the_single_pass_kernel(dtype):
     # Above two tiles, rays against one torus run in a loop over equal tiles
-    # (each a multiple of the vector width, the last padded); rays given
+    # (each a multiple of the vector width, the last overlapping the one
+    # before), from one thread per core; rays given
     # their own t_max take the single-pass kernel. Both must give the same hits.
     from torusfit._intersect import _TILE
 
@@ -318,3 +343,49 @@ def test_tiled_batches_match_the_single_pass_kernel(dtype):
     fwd = np.abs(t1 - t2) * dn * cos / L
     assert fwd.max() <= 8 * np.finfo(dtype).eps, fwd.max()
     np.testing.assert_array_equal(np.asarray(tiled.point)[~h], 0)
+
+
+def test_raycast_chunks_match_intersect_and_report_progress():
+    # raycast computes chunks from one thread per core and copies each into
+    # the numpy outputs; every ray must land where intersect puts it, given
+    # outputs must be filled in place, and progress must count up to N.
+    n, chunk = 20_288, 4096  # multiples of 64: XLA vectorises every ray alike
+    rng = np.random.default_rng(11)
+    T = _torus(np.float32, r1=0.3)
+    o = (rng.normal(size=(n, 3)) * 0.2 + [0.0, -4.0, 1.0]).astype(np.float32)
+    d = (rng.normal(size=(n, 3)) * 0.3 + [0.0, 1.0, -0.25]).astype(np.float32)
+    seen = []
+    t_out = np.full(n, -1.0, np.float32)
+    res = torusfit.raycast(T, o, d, chunk=chunk, out={"t": t_out}, progress=lambda done, total: seen.append((done, total)))
+    ref = jax.jit(intersect)(T, o, d)
+    assert res["t"] is t_out
+    assert 0.1 < float(np.mean(res["hit"])) < 0.9
+    for name in ("t", "hit", "point", "normal"):
+        np.testing.assert_array_equal(res[name], np.asarray(getattr(ref, name)), err_msg=name)
+    assert [done for done, _ in seen] == [min(s + chunk, n) for s in range(0, n, chunk)]
+    assert {total for _, total in seen} == {n}
+
+
+@pytest.mark.parametrize("x64", [False, True])
+def test_threaded_parts_follow_the_callers_x64_setting(x64):
+    # The parts run from worker threads; a `with jax.enable_x64(...)` block
+    # holds for its own thread only, and the workers must follow it: float64
+    # rays stay float64 inside such a block, float32 outside.
+    from torusfit import _intersect
+
+    n = 2 * _intersect._TILE + 640
+    rng = np.random.default_rng(8)
+    o = rng.normal(size=(n, 3)) * 0.2 + [0.0, -4.0, 1.0]
+    d = rng.normal(size=(n, 3)) * 0.3 + [0.0, 1.0, -0.25]
+    before = jax.config.jax_enable_x64
+    try:
+        jax.config.update("jax_enable_x64", not x64)  # the process-wide setting, which the block overrides
+        with jax.enable_x64(x64):
+            T = torusfit.Torus.circular([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 0.3)
+            assert _intersect._parts(n, [o]) > 1 or _intersect._threads() == 1
+            h = intersect(T, o, d)
+            ref = jax.jit(intersect)(T, o, d)
+    finally:
+        jax.config.update("jax_enable_x64", before)
+    assert h.t.dtype == ref.t.dtype == (np.float64 if x64 else np.float32)
+    np.testing.assert_array_equal(np.asarray(h.t), np.asarray(ref.t))

@@ -37,8 +37,11 @@ tangents.
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import math
+import os
+import threading
 
 import equinox as eqx
 import jax
@@ -485,8 +488,103 @@ def intersect(
         if mesh is not None:
             return _sharded_hit(mesh, shape, n, args)
     if n > 2 * _TILE and shared:
+        k = _parts(n, leaves)
+        if k > 1:
+            return _threaded_hit(shape, n, k, args)
         return _tiled_hit(shape, n, args)
     return _hit_jit(shape, *args)
+
+
+def _threads() -> int:
+    """Threads to split concrete work on the CPU over: one per core this
+    process may use (XLA runs the kernels inside a loop, such as the loop
+    over tiles, on one core); 1 off the CPU."""
+    if jax.default_backend() != "cpu":
+        return 1
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _parts(n, leaves) -> int:
+    """How many parts, each from its own thread, ``n`` rays are split into
+    (1 for traced rays)."""
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return 1
+    return max(1, min(_threads(), n // _TILE))
+
+
+_POOL_LOCK = threading.Lock()
+_POOL: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
+
+
+def _pool(k: int) -> concurrent.futures.ThreadPoolExecutor:
+    """A process-wide pool of ``k`` threads (made on first use)."""
+    with _POOL_LOCK:
+        if k not in _POOL:
+            _POOL[k] = concurrent.futures.ThreadPoolExecutor(k, thread_name_prefix=f"torusfit-{k}")
+        return _POOL[k]
+
+
+if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's threads
+    os.register_at_fork(after_in_child=_POOL.clear)
+
+
+def _submit(k: int, fn, *args) -> concurrent.futures.Future:
+    """``fn(*args)`` on :func:`_pool` ``(k)``, under the caller's
+    ``jax_enable_x64`` (a ``with jax.enable_x64(...)`` block holds for its
+    own thread only: a worker would otherwise trace float64 rays as float32)."""
+    x64 = bool(jax.config.jax_enable_x64)
+
+    def run():
+        with jax.enable_x64(x64):
+            return fn(*args)
+
+    return _pool(k).submit(run)
+
+
+def _threaded_hit(shape, n, k, args):
+    """Concrete rays against one torus in ``k`` contiguous parts, each run
+    by :func:`_tiled_part` from its own thread, then joined.
+
+    XLA on CPU runs the kernels inside a loop (the loop over tiles) on one
+    core, and two programs dispatched from one thread run one after the
+    other; programs started from separate threads run at once. The parts
+    have one size, a multiple of ``_LANES`` (the last one starts early and
+    overlaps the one before), so there is one compilation."""
+    m = -(-n // (k * _LANES)) * _LANES
+    starts = [min(i * m, n - m) for i in range(k)]
+    futures = [_submit(k, lambda s: jax.block_until_ready(_tiled_part(shape, n, m, s, args)), s) for s in starts]
+    _compile_join(shape, tuple(starts), args[7].dtype)  # meanwhile, on a first call
+    parts = [f.result() for f in futures]
+    return _join(shape, tuple(starts), parts)
+
+
+@functools.cache
+def _compile_join(shape, starts, dtype):
+    """Compile :func:`_join` ahead (its jit cache then holds it)."""
+    m = math.prod(shape) - starts[-1]
+    part = [jax.ShapeDtypeStruct((m,), dtype), jax.ShapeDtypeStruct((m,), bool)]
+    part += [jax.ShapeDtypeStruct((m, 3), dtype)] * 2
+    _join.lower(shape, starts, [tuple(part)] * len(starts)).compile()
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _tiled_part(shape, n, m, start, args):
+    """:func:`_tile_loop` on rays ``start : start + m`` of the flattened batch."""
+    C, A, R, r1, r2, o, d, t_min, t_max, segment = args
+    return _tile_loop(_flat(o, shape), _flat(d, shape), start, m, args)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _join(shape, starts, parts):
+    # The last part overlaps the one before: only its new rays are kept.
+    n = math.prod(shape)
+    keep = [b - a for a, b in zip(starts, starts[1:])] + [n - starts[-1]]
+
+    def cat(*xs):
+        return jnp.concatenate([x[:k] for x, k in zip(xs, keep)]).reshape(shape + xs[0].shape[1:])
+
+    t, hit, point, normal = (cat(*xs) for xs in zip(*parts))
+    return Hit(t=t, hit=hit, point=point, normal=normal)
 
 
 # Tiles are multiples of this many rays: XLA's CPU loops over a length that
@@ -537,34 +635,44 @@ _TILE = 32768
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _tiled_hit(shape, n, args):
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
-    # nb tiles of at most _TILE rays, as equal as a multiple of _LANES allows:
-    # the padding is then under _LANES rays a tile (131,075 rays: 10.4 Mray/s
-    # in tiles of 32,768, a quarter of them padding).
-    nb = -(-n // _TILE)
-    tile = -(-n // (nb * _LANES)) * _LANES
-    pad = nb * tile - n
+    t, hit, point, normal = _tile_loop(_flat(o, shape), _flat(d, shape), 0, n, args)
+    return Hit(t=t.reshape(shape), hit=hit.reshape(shape), point=point.reshape(shape + (3,)),
+               normal=normal.reshape(shape + (3,)))
 
-    def tiles(x):
-        # x/y/z components, each contiguous: XLA vectorises loops over those.
-        x = jnp.broadcast_to(x, shape + (3,)).reshape(n, 3)
-        x = jnp.pad(x, ((0, pad), (0, 0)), mode="edge")
-        return tuple(x[:, i].reshape(nb, tile) for i in range(3))
 
-    def one(od):
-        # x/y/z components out of the loop too: XLA writes those faster than slabs.
-        return _hit_parts((tile,), C, A, R, r1, r2, od[0], od[1], t_min, t_max, segment)
+def _flat(x, shape):
+    n = math.prod(shape)
+    return jnp.broadcast_to(x, shape + (3,)).reshape(n, 3)
 
-    t, hit, point, normal = jax.lax.map(one, (tiles(o), tiles(d)))
 
-    def untile(x):
-        return x.reshape(nb * tile)[:n].reshape(shape)
+def _tile_loop(o, d, start, m, args):
+    """The kernel on rays ``start : start + m`` of the flat ``(N, 3)`` rays
+    ``o``, ``d``, in a loop over tiles; returns ``t``, ``hit``, ``point`` and
+    ``normal`` of those rays."""
+    C, A, R, r1, r2, _, _, t_min, t_max, segment = args
+    # nb tiles of at most _TILE rays, as equal as a multiple of _LANES allows
+    # (131,075 rays: 10.4 Mray/s in tiles of 32,768, a quarter of them
+    # padding). The last tile starts early and overlaps the one before: its
+    # rays are computed twice, with the same results, and no copy of the
+    # rays is padded.
+    nb = -(-m // _TILE)
+    tile = min(m, -(-m // (nb * _LANES)) * _LANES)
+    dtype = t_min.dtype
 
-    return Hit(
-        t=untile(t),
-        hit=untile(hit),
-        point=jnp.stack([untile(x) for x in point], -1),
-        normal=jnp.stack([untile(x) for x in normal], -1),
-    )
+    def body(i, out):
+        at = jnp.minimum(i * tile, m - tile)
+        # x/y/z components of the tile, each contiguous: XLA vectorises loops
+        # over those. Divided by an exact 1 so that XLA stores them, rather
+        # than fusing the strided loads into every consumer (an
+        # optimization_barrier does not survive XLA's CPU pipeline).
+        one = jnp.asarray(i + 1, dtype) / jnp.asarray(i + 1, dtype)
+        od = [tuple(c / one for c in _unstack(jax.lax.dynamic_slice_in_dim(x, start + at, tile))) for x in (o, d)]
+        t, hit, point, normal = _hit_parts((tile,), C, A, R, r1, r2, od[0], od[1], t_min, t_max, segment)
+        new = (t, hit, jnp.stack(point, -1), jnp.stack(normal, -1))
+        return tuple(jax.lax.dynamic_update_slice_in_dim(x, y, at, 0) for x, y in zip(out, new))
+
+    out = (jnp.zeros(m, dtype), jnp.zeros(m, bool), jnp.zeros((m, 3), dtype), jnp.zeros((m, 3), dtype))
+    return jax.lax.fori_loop(0, nb, body, out)
 
 
 def _ray_components(x, shape):

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._intersect import intersect
+from ._intersect import _submit, _threads, intersect
 from ._sharding import ray_mesh, ray_spec
 from ._torus import Torus
 
@@ -132,6 +132,29 @@ def raycast(
             out[key][s0:s1] = np.asarray(arr)[:m]
         if progress is not None:
             progress(s1, n)
+
+    workers = 1 if mesh is not None else min(_threads(), -(-n // chunk))
+    if workers > 1:
+        # XLA on CPU runs the kernel's loop over tiles on one core: chunks
+        # computed and copied out from one thread per core run at once.
+        def work(start):
+            s0, s1, res = launch(start)
+            for key, arr in zip(("t", "hit", "point", "normal"), res):
+                out[key][s0:s1] = np.asarray(arr)[: s1 - s0]
+            return s1
+
+        pending = collections.deque()
+        for start in range(0, n, chunk):
+            pending.append(_submit(workers, work, start))
+            if len(pending) > 2 * workers:
+                done = pending.popleft().result()
+                if progress is not None:
+                    progress(done, n)
+        while pending:
+            done = pending.popleft().result()
+            if progress is not None:
+                progress(done, n)
+        return out
 
     # Keep a few chunks in flight: JAX dispatches asynchronously, so the CPU
     # computes the next chunks while this one is copied out.
