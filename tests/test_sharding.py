@@ -58,6 +58,23 @@ SCRIPT = textwrap.dedent(
             "normal_diff": float(np.abs(np.asarray(h.normal)[0] - np.asarray(r.normal)).max()),
         }
 
+    # Above two tiles a device's slice runs the loop over tiles inside shard_map.
+    from torusfit._intersect import _TILE
+    m = 4 * _TILE + 6
+    ob = (rng.normal(size=(m, 3)) * 0.2 + [0, 0, 3]).astype(np.float32)
+    db = (rng.normal(size=(m, 3)) * 0.3 + [0, 0, -1]).astype(np.float32)
+    hb, rb = torusfit.intersect(tor, ob, db), jax.jit(torusfit.intersect)(tor, ob, db)
+    hit = np.asarray(rb.hit)
+    out["tiled_hit_equal"] = bool(np.array_equal(np.asarray(hb.hit), hit))
+    # Max differences in units of float32's eps times the problem size 1 + r + |d| t.
+    L = 1.3 + np.linalg.norm(db, axis=-1) * np.where(hit, np.asarray(rb.t), 0)
+    out["tiled_diff"] = {
+        k: float((np.abs(np.asarray(getattr(hb, k), np.float64) - np.asarray(getattr(rb, k)))
+                  .reshape(m, -1).max(-1)[hit] / (L[hit] if k != "normal" else 1)).max() / np.finfo(np.float32).eps)
+        for k in ("t", "point", "normal")
+    }
+    out["tiled_hits"] = int(np.asarray(hb.hit).sum())
+
     # fit: the least-squares stages see the rays split over the mesh.
     scan = data_synth.synth("random", seed=3, resolution=(64, 48))
     ray_o, ray_d = scan.rays()
@@ -92,6 +109,16 @@ def two_devices():
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
     return json.loads(line[len("RESULT "):])
+
+
+def test_tiled_slices_inside_shard_map_equal_one_device(two_devices):
+    assert two_devices["tiled_hit_equal"]
+    # XLA compiles the partitioned program on its own, so roundings may differ
+    # by an ulp or two of the problem size; the normal turns by that over the
+    # tube's radius 0.3 (about 4 / 0.3 times more).
+    diff = two_devices["tiled_diff"]
+    assert diff["t"] <= 8 and diff["point"] <= 8 and diff["normal"] <= 8 * 4 / 0.3, diff
+    assert two_devices["tiled_hits"] > 1000
 
 
 def test_two_host_devices(two_devices):

@@ -671,7 +671,8 @@ def _tile_loop(o, d, start, m, args):
         new = (t, hit, jnp.stack(point, -1), jnp.stack(normal, -1))
         return tuple(jax.lax.dynamic_update_slice_in_dim(x, y, at, 0) for x, y in zip(out, new))
 
-    out = (jnp.zeros(m, dtype), jnp.zeros(m, bool), jnp.zeros((m, 3), dtype), jnp.zeros((m, 3), dtype))
+    # (zeros_like keeps the rays' sharding type inside shard_map.)
+    out = tuple(jnp.zeros_like(o, dt, shape=sh) for dt, sh in ((dtype, m), (bool, m), (dtype, (m, 3)), (dtype, (m, 3))))
     return jax.lax.fori_loop(0, nb, body, out)
 
 

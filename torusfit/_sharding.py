@@ -17,11 +17,13 @@ multi-host job. With a single device no mesh is made and the single-device
 code runs unchanged.
 
 On a CPU, JAX makes one device, and XLA runs a loop (the intersector's loop
-over tiles of rays) on one core of it. :func:`use_cpu_devices` (before any
-JAX computation; ``torusfit raycast`` does it) splits the host into one
-device per core, so that the tiles run on all cores (1.6x on two). It changes
-JAX's process-wide configuration, which is why importing torusfit does not do
-it. ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` does the same from
+over tiles of rays) on one core of it. Without a mesh, ``intersect`` on
+concrete rays and ``raycast`` therefore run one part of the rays per core,
+each from its own thread. :func:`use_cpu_devices` (before any JAX
+computation; ``torusfit raycast`` does it) splits the host into one device
+per core instead, which also splits a fit's rays. It changes JAX's
+process-wide configuration, which is why importing torusfit does not do it.
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` does the same from
 the environment.
 """
 
