@@ -717,3 +717,27 @@ def test_valid_measurements_need_a_positive_depth_and_a_finite_nonzero_ray():
     pts = _points(o, d, depth, got)
     np.testing.assert_array_equal(pts[got], o[got] + depth[got, None] * d[got])
     assert np.all(np.isnan(pts[~got]))
+
+
+def test_fit_many_gives_each_scans_own_fit_in_order():
+    # fit_many fits the scans from one thread per core: each result must be
+    # the one fit gives that scan alone, in the scans' order, and a scan that
+    # cannot be fitted must be named.
+    scans = [data_synth.synth("random", seed=s) for s in (1, 2, 3)]
+    o = np.stack([np.asarray(sc.rays()[0], np.float32) for sc in scans])
+    d = np.stack([np.asarray(sc.rays()[1], np.float32) for sc in scans])
+    depth = np.stack([np.asarray(sc.depth, np.float32) for sc in scans])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torusfit.FitWarning)
+        many = torusfit.fit_many(o, d, depth)
+        alone = [torusfit.fit(o[i], d[i], depth[i]) for i in range(3)]
+    assert len(many) == 3
+    for a, b, sc in zip(many, alone, scans):
+        np.testing.assert_array_equal(np.asarray(a.torus.R), np.asarray(b.torus.R))
+        np.testing.assert_array_equal(np.asarray(a.torus.center), np.asarray(b.torus.center))
+        assert bool(a.converged) == bool(b.converged)
+        assert abs(float(a.torus.R) - float(sc.truth.R)) < 0.02 * float(sc.truth.R)
+    bad = depth.copy()
+    bad[1] = np.nan
+    with pytest.raises(ValueError, match="fit_many: scan 1"):
+        torusfit.fit_many(o, d, bad)

@@ -382,7 +382,7 @@ def test_threaded_parts_follow_the_callers_x64_setting(x64):
         jax.config.update("jax_enable_x64", not x64)  # the process-wide setting, which the block overrides
         with jax.enable_x64(x64):
             T = torusfit.Torus.circular([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 0.3)
-            assert _intersect._parts(n, [o]) > 1 or _intersect._threads() == 1
+            assert _intersect._parts(n, [o]) > 1 or torusfit._threads.cores() == 1
             h = intersect(T, o, d)
             ref = jax.jit(intersect)(T, o, d)
     finally:

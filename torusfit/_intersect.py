@@ -37,11 +37,8 @@ tangents.
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import math
-import os
-import threading
 
 import equinox as eqx
 import jax
@@ -50,6 +47,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._quartic import accelerated_newton, quartic_breakpoints, taylor2_step
 from ._sharding import padded_size, ray_mesh, ray_spec
+from ._threads import cores, submit
 from ._torus import Torus
 
 
@@ -495,50 +493,12 @@ def intersect(
     return _hit_jit(shape, *args)
 
 
-def _threads() -> int:
-    """Threads to split concrete work on the CPU over: one per core this
-    process may use (XLA runs the kernels inside a loop, such as the loop
-    over tiles, on one core); 1 off the CPU."""
-    if jax.default_backend() != "cpu":
-        return 1
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
 def _parts(n, leaves) -> int:
     """How many parts, each from its own thread, ``n`` rays are split into
     (1 for traced rays)."""
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return 1
-    return max(1, min(_threads(), n // _TILE))
-
-
-_POOL_LOCK = threading.Lock()
-_POOL: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
-
-
-def _pool(k: int) -> concurrent.futures.ThreadPoolExecutor:
-    """A process-wide pool of ``k`` threads (made on first use)."""
-    with _POOL_LOCK:
-        if k not in _POOL:
-            _POOL[k] = concurrent.futures.ThreadPoolExecutor(k, thread_name_prefix=f"torusfit-{k}")
-        return _POOL[k]
-
-
-if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's threads
-    os.register_at_fork(after_in_child=_POOL.clear)
-
-
-def _submit(k: int, fn, *args) -> concurrent.futures.Future:
-    """``fn(*args)`` on :func:`_pool` ``(k)``, under the caller's
-    ``jax_enable_x64`` (a ``with jax.enable_x64(...)`` block holds for its
-    own thread only: a worker would otherwise trace float64 rays as float32)."""
-    x64 = bool(jax.config.jax_enable_x64)
-
-    def run():
-        with jax.enable_x64(x64):
-            return fn(*args)
-
-    return _pool(k).submit(run)
+    return max(1, min(cores(), n // _TILE))
 
 
 def _threaded_hit(shape, n, k, args):
@@ -546,13 +506,12 @@ def _threaded_hit(shape, n, k, args):
     by :func:`_tiled_part` from its own thread, then joined.
 
     XLA on CPU runs the kernels inside a loop (the loop over tiles) on one
-    core, and two programs dispatched from one thread run one after the
-    other; programs started from separate threads run at once. The parts
+    core (see :mod:`torusfit._threads`). The parts
     have one size, a multiple of ``_LANES`` (the last one starts early and
     overlaps the one before), so there is one compilation."""
     m = -(-n // (k * _LANES)) * _LANES
     starts = [min(i * m, n - m) for i in range(k)]
-    futures = [_submit(k, lambda s: jax.block_until_ready(_tiled_part(shape, n, m, s, args)), s) for s in starts]
+    futures = [submit(k, lambda s: jax.block_until_ready(_tiled_part(shape, n, m, s, args)), s) for s in starts]
     _compile_join(shape, tuple(starts), args[7].dtype)  # meanwhile, on a first call
     parts = [f.result() for f in futures]
     return _join(shape, tuple(starts), parts)

@@ -11,8 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._intersect import _submit, _threads, intersect
+from ._intersect import intersect
 from ._sharding import ray_mesh, ray_spec
+from ._threads import cores, submit
 from ._torus import Torus
 
 
@@ -58,9 +59,10 @@ def raycast(
 
     For batches too large to pass through one :func:`torusfit.intersect` call
     (memory) or where throughput matters on CPU: every chunk has the same
-    shape, so there is one compilation; chunks are dispatched ahead while the
-    previous one is copied out, so both cores stay busy; peak memory beyond
-    the inputs and outputs is a few chunks.
+    shape, so there is one compilation; on a single CPU device the chunks are
+    computed and copied out from one thread per core, elsewhere dispatched
+    ahead while the previous one is copied out; peak memory beyond the
+    inputs and outputs is a few chunks per thread.
 
     Arguments:
         torus: an unbatched :class:`Torus`.
@@ -133,7 +135,7 @@ def raycast(
         if progress is not None:
             progress(s1, n)
 
-    workers = 1 if mesh is not None else min(_threads(), -(-n // chunk))
+    workers = 1 if mesh is not None else min(cores(), -(-n // chunk))
     if workers > 1:
         # XLA on CPU runs the kernel's loop over tiles on one core: chunks
         # computed and copied out from one thread per core run at once.
@@ -145,7 +147,7 @@ def raycast(
 
         pending = collections.deque()
         for start in range(0, n, chunk):
-            pending.append(_submit(workers, work, start))
+            pending.append(submit(workers, work, start))
             if len(pending) > 2 * workers:
                 done = pending.popleft().result()
                 if progress is not None:

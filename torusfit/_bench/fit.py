@@ -95,6 +95,7 @@ import jax
 import jax.numpy as jnp
 import torusfit
 from torusfit._fit._params import from_report, report_vector, tangent_basis
+from torusfit._threads import cores
 
 RES = (160, 120)
 BIG_RES = (640, 480)
@@ -687,6 +688,7 @@ class Record:
     widened: int = 0
     skipped: int = 0
     failures: list = dataclasses.field(default_factory=list)
+    scans: list = dataclasses.field(default_factory=list)  # the depth scans fitted, for fit_many
 
 
 def run_family(name, fam: Family, n: int, peers: bool, cgal_ok: bool, log) -> Record:
@@ -716,6 +718,8 @@ def run_family(name, fam: Family, n: int, peers: bool, cgal_ok: bool, log) -> Re
         z_tp = None
         if fam.gaussian and cov is not None and case.points is not None:
             z_tp = param_errors(truth_point_fit(case, fam.model, inl).torus, truth, elliptical) / sd
+        if case.points is None:
+            rec.scans.append(case.scan)
         try:
             res, secs = fit_case(case, fam.model)
             fitted, conv = res.torus, bool(res.converged)
@@ -933,6 +937,28 @@ def _describe_failure(f) -> str:
             f"automatic start: {start}")
 
 
+def fit_many_seconds(scans, model: str, repeats: int = 2) -> float | None:
+    """Warm wall seconds per scan of one ``torusfit.fit_many`` call over
+    ``scans`` (which fits them from one thread per core), best of
+    ``repeats``; ``None`` without two scans to fit. Their programs are
+    compiled by the single fits before."""
+    if len(scans) < 2:
+        return None
+    rays = [sc.rays() for sc in scans]
+    o = np.stack([np.asarray(r[0], np.float32) for r in rays])
+    d = np.stack([np.asarray(r[1], np.float32) for r in rays])
+    depth = np.stack([np.asarray(sc.depth, np.float32) for sc in scans])
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        try:
+            jax.block_until_ready(torusfit.fit_many(o, d, depth, model=model))
+        except ValueError:
+            return None
+        best = min(best, time.perf_counter() - t0)
+    return best / len(scans)
+
+
 def _source_state() -> str:
     """The commit, and which of the fitter's files differ from it (results move with them)."""
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -1009,6 +1035,19 @@ def main(argv=None) -> int:
         records[name] = rec
         _print_family_row(fam, rec)
 
+    many = {}
+    for name, rec in records.items():
+        many[name] = fit_many_seconds(rec.scans, FAMILIES[name].model)
+    if any(v is not None for v in many.values()):
+        print(f"\n## fit_many: the same scans in one call, from one thread per core "
+              f"({cores()} here)\n")
+        _header(["family", "scans", "s/scan (fit_many, warm)", "median s/fit alone", "ratio"])
+        for name, v in many.items():
+            if v is not None:
+                alone = float(np.nanmedian(records[name].secs["torusfit"]))
+                print(f"| {FAMILIES[name].label} | {len(records[name].scans)} | {v:.3f} | {alone:.3f} | "
+                      f"{v / alone:.2f} |")
+
     all_ok = [ok for rec in records.values() for ok in rec.ok["torusfit"]]
     if records and peers:
         print("\n## Peers, on the same scans\n")
@@ -1044,6 +1083,12 @@ def main(argv=None) -> int:
         print(f"- median s/fit (warm, 160 x 120) {med:.3f} s over all families, slowest family "
               f"{worst[0]:.3f} s ({worst[1]}) (target <= 0.05): "
               f"{'met' if worst[0] <= 0.05 else 'MISSED'}")
+    done = {k: v for k, v in many.items() if v is not None}
+    if done:
+        slow = max((v, FAMILIES[k].label) for k, v in done.items())
+        print(f"- through fit_many (several scans at once, one thread per core): slowest family "
+              f"{slow[0]:.3f} s per scan ({slow[1]}) (target <= 0.05 per scan): "
+              f"{'met' if slow[0] <= 0.05 else 'MISSED'}")
     if big is not None:
         print(f"- 640 x 480 warm {big['warm']:.3f} s (target <= 0.15): "
               f"{'met' if big['warm'] <= 0.15 else 'MISSED'}")

@@ -370,6 +370,16 @@ def worker_jax(spec: dict) -> dict:
             np.save(pre + "_point.npy", np.asarray(h.point))
         del h
 
+        # The call a user makes on concrete arrays: above two tiles the
+        # library runs one part of the rays per core, each from its own thread.
+        hc = jax.block_until_ready(torusfit.intersect(torus, o, d))
+        same = bool(np.array_equal(np.asarray(hc.t), t_np)) and bool(np.array_equal(np.asarray(hc.hit), hit_np))
+        s = best_of(lambda: jax.block_until_ready(torusfit.intersect(torus, o, d)), repeats)
+        rows.append(dict(what="intersect on concrete arrays (device arrays; one part per core, in threads)",
+                         dtype=dname, rays=n, best_s=s, **_cpu(), hit_frac=float(np.mean(hc.hit)),
+                         note=f"bit-identical to one jit call: {same}"))
+        del hc
+
         # raycast: numpy in, numpy out (the host copies are part of it).
         chunks = [spec["chunk"]] + (spec["chunk_sweep"] if n == max(spec["rays"]) else [])
         for chunk in chunks:
@@ -998,10 +1008,13 @@ def main(argv=None) -> int:
                 continue
             rc = [r for r in mine if r["what"].startswith(f"raycast, chunk={args.chunk} ")]
             best = max(mine, key=_rate)
+            conc = [r for r in mine if r["what"].startswith("intersect on concrete")]
             ways = [("intersect, one jit call", one[0])]
+            if conc:
+                ways.append(("intersect on concrete arrays (threads)", conc[0]))
             if rc:
                 ways.append((f"raycast (default chunk {args.chunk})", rc[0]))
-            if best is not one[0] and (not rc or best is not rc[0]):
+            if all(best is not r for _, r in ways):
                 ways.append((f"fastest way here: {best['what']}", best))
             tv = find(lambda r: r["what"].startswith("trivial") and r["dtype"] == dt
                       and r["rays"] == n)

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._sharding import padded_size, ray_mesh, shard_rays
+from .._threads import map_in_threads
 from .._programs import FEW_LOOPS, stored_jit
 from .._torus import Torus
 from ._init import initial_guess
@@ -506,10 +507,9 @@ def _other_basins(result: FitResult, points, valid, run, swapped=False) -> FitRe
         return result
     C, R = np.asarray(torus.center, np.float64), float(torus.R)
     spine = C + R * u
-    candidates = [result]
-    for f in ARC_RADII:
-        start = Torus(spine - f * R * u, torus.axis, f * R, torus.r1, torus.r2)
-        candidates.append(run(jax.tree.map(lambda x: jnp.asarray(x, dtype), start)))
+    starts = [Torus(spine - f * R * u, torus.axis, f * R, torus.r1, torus.r2) for f in ARC_RADII]
+    # (Independent fits: from one thread per core at once.)
+    candidates = [result, *map_in_threads(run, [jax.tree.map(lambda x: jnp.asarray(x, dtype), s) for s in starts])]
     candidates = [c for c in candidates if c is result or bool(c.converged)]
     scale = min(float(c.scale) for c in candidates)
     if not (np.isfinite(scale) and scale > 0):
@@ -911,17 +911,26 @@ def fit_scan(scan, **kwargs) -> FitResult:
 
 def fit_many(origins, directions, depth, **kwargs) -> list[FitResult]:
     """Fit several separate scans (the leading axis of each argument), one
-    :class:`FitResult` each. For one compiled, vmapped call over many scans
-    use ``jax.vmap`` over :func:`torusfit.fit_core` with starts from
-    :func:`torusfit.initial_guess`."""
+    :class:`FitResult` each, in order, with :func:`fit`'s keyword arguments.
+    On a CPU the scans are fitted from one thread per core at once (XLA runs
+    one fit's solver loop on one core); each result is the one :func:`fit`
+    gives that scan alone, and its ``seconds`` its own wall time. For one
+    compiled, vmapped call over many scans use ``jax.vmap`` over
+    :func:`torusfit.fit_core` with starts from :func:`torusfit.initial_guess`.
+
+    Raises:
+        ValueError: as :func:`fit`, naming the first scan (in order) that
+            raised it.
+    """
     depth = np.asarray(depth)
     n = depth.shape[0]
     o = np.broadcast_to(np.asarray(origins), depth.shape + (3,))
     d = np.broadcast_to(np.asarray(directions), depth.shape + (3,))
-    results = []
-    for i in range(n):
+
+    def one(i):
         try:
-            results.append(fit(o[i], d[i], depth[i], **kwargs))
+            return fit(o[i], d[i], depth[i], **kwargs)
         except ValueError as err:
             raise ValueError(f"fit_many: scan {i}: {err}") from err
-    return results
+
+    return map_in_threads(one, range(n))
