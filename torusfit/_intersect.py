@@ -594,20 +594,31 @@ _TILE = 32768
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _tiled_hit(shape, n, args):
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
-    t, hit, point, normal = _tile_loop(_flat(o, shape), _flat(d, shape), 0, n, args)
+    # The rays as x/y/z components made before the loop: this program also
+    # runs traced, inside shard_map among others, and there XLA fused the
+    # tiles' strided slices of (N, 3) rays into every consumer despite the
+    # division below (raycast over two devices ran 1.45x slower).
+    o, d = (x if isinstance(x, tuple) else tuple(x[:, i] for i in range(3))
+            for x in (_flat(o, shape), _flat(d, shape)))
+    t, hit, point, normal = _tile_loop(o, d, 0, n, args)
     return Hit(t=t.reshape(shape), hit=hit.reshape(shape), point=point.reshape(shape + (3,)),
                normal=normal.reshape(shape + (3,)))
 
 
 def _flat(x, shape):
+    """Rays ``(..., 3)`` broadcast to ``shape`` as flat ``(N, 3)``; x/y/z
+    components (a 3-tuple) as three flat ``(N,)`` arrays."""
     n = math.prod(shape)
+    if isinstance(x, tuple):
+        return tuple(jnp.broadcast_to(c, shape).reshape(n) for c in x)
     return jnp.broadcast_to(x, shape + (3,)).reshape(n, 3)
 
 
 def _tile_loop(o, d, start, m, args):
     """The kernel on rays ``start : start + m`` of the flat ``(N, 3)`` rays
-    ``o``, ``d``, in a loop over tiles; returns ``t``, ``hit``, ``point`` and
-    ``normal`` of those rays."""
+    ``o``, ``d`` (or of their flat x/y/z components, 3-tuples), in a loop
+    over tiles; returns ``t``, ``hit``, ``point`` and ``normal`` of those
+    rays."""
     C, A, R, r1, r2, _, _, t_min, t_max, segment = args
     # nb tiles of at most _TILE rays, as equal as a multiple of _LANES allows
     # (131,075 rays: 10.4 Mray/s in tiles of 32,768, a quarter of them
@@ -623,15 +634,24 @@ def _tile_loop(o, d, start, m, args):
         # x/y/z components of the tile, each contiguous: XLA vectorises loops
         # over those. Divided by an exact 1 so that XLA stores them, rather
         # than fusing the strided loads into every consumer (an
-        # optimization_barrier does not survive XLA's CPU pipeline).
-        one = jnp.asarray(i + 1, dtype) / jnp.asarray(i + 1, dtype)
-        od = [tuple(c / one for c in _unstack(jax.lax.dynamic_slice_in_dim(x, start + at, tile))) for x in (o, d)]
+        # optimization_barrier does not survive XLA's CPU pipeline). The 1
+        # comes from the data (s / s, s finite and >= 1), so that XLA cannot
+        # fold it away, as it did from the loop index in a short loop.
+        if isinstance(o, tuple):  # components already (see _sharded_kernel)
+            od = [tuple(jax.lax.dynamic_slice_in_dim(c, start + at, tile) for c in x) for x in (o, d)]
+        else:
+            tiles = [jax.lax.dynamic_slice_in_dim(x, start + at, tile) for x in (o, d)]
+            s = jnp.abs(tiles[0][0, 0]) + 1
+            s = jnp.where(jnp.isfinite(s), s, 1)
+            one = s / s
+            od = [tuple(c / one for c in _unstack(x)) for x in tiles]
         t, hit, point, normal = _hit_parts((tile,), C, A, R, r1, r2, od[0], od[1], t_min, t_max, segment)
         new = (t, hit, jnp.stack(point, -1), jnp.stack(normal, -1))
         return tuple(jax.lax.dynamic_update_slice_in_dim(x, y, at, 0) for x, y in zip(out, new))
 
     # (zeros_like keeps the rays' sharding type inside shard_map.)
-    out = tuple(jnp.zeros_like(o, dt, shape=sh) for dt, sh in ((dtype, m), (bool, m), (dtype, (m, 3)), (dtype, (m, 3))))
+    like = o[0] if isinstance(o, tuple) else o
+    out = tuple(jnp.zeros_like(like, dt, shape=sh) for dt, sh in ((dtype, m), (bool, m), (dtype, (m, 3)), (dtype, (m, 3))))
     return jax.lax.fori_loop(0, nb, body, out)
 
 
