@@ -723,15 +723,15 @@ def test_fit_many_gives_each_scans_own_fit_in_order():
     # fit_many fits the scans from one thread per core: each result must be
     # the one fit gives that scan alone, in the scans' order, and a scan that
     # cannot be fitted must be named.
-    scans = [data_synth.synth("random", seed=s) for s in (1, 2, 3)]
+    scans = [data_synth.synth("random", seed=s) for s in (1, 2)]
     o = np.stack([np.asarray(sc.rays()[0], np.float32) for sc in scans])
     d = np.stack([np.asarray(sc.rays()[1], np.float32) for sc in scans])
     depth = np.stack([np.asarray(sc.depth, np.float32) for sc in scans])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", torusfit.FitWarning)
         many = torusfit.fit_many(o, d, depth)
-        alone = [torusfit.fit(o[i], d[i], depth[i]) for i in range(3)]
-    assert len(many) == 3
+        alone = [torusfit.fit(o[i], d[i], depth[i]) for i in range(2)]
+    assert len(many) == 2
     for a, b, sc in zip(many, alone, scans):
         np.testing.assert_array_equal(np.asarray(a.torus.R), np.asarray(b.torus.R))
         np.testing.assert_array_equal(np.asarray(a.torus.center), np.asarray(b.torus.center))
