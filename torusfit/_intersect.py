@@ -506,9 +506,9 @@ def _threaded_hit(shape, n, k, args):
     by :func:`_tiled_part` from its own thread, then joined.
 
     XLA on CPU runs the kernels inside a loop (the loop over tiles) on one
-    core (see :mod:`torusfit._threads`). The parts
-    have one size, a multiple of ``_LANES`` (the last one starts early and
-    overlaps the one before), so there is one compilation."""
+    core (see :mod:`torusfit._threads`). The parts have one size, a multiple
+    of ``_LANES`` (the last one starts early and overlaps the one before),
+    so there is one compilation."""
     m = -(-n // (k * _LANES)) * _LANES
     starts = [min(i * m, n - m) for i in range(k)]
     futures = [submit(k, lambda s: jax.block_until_ready(_tiled_part(shape, n, m, s, args)), s) for s in starts]
@@ -535,7 +535,8 @@ def _tiled_part(shape, n, m, start, args):
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _join(shape, starts, parts):
-    # The last part overlaps the one before: only its new rays are kept.
+    """One :class:`Hit` of ``shape`` from the parts that start at ``starts``
+    (the last part overlaps the one before: only its new rays are kept)."""
     n = math.prod(shape)
     keep = [b - a for a, b in zip(starts, starts[1:])] + [n - starts[-1]]
 
