@@ -599,8 +599,7 @@ def _tiled_hit(shape, n, args):
     # runs traced, inside shard_map among others, and there XLA fused the
     # tiles' strided slices of (N, 3) rays into every consumer despite the
     # division below (raycast over two devices ran 1.45x slower).
-    o, d = (x if isinstance(x, tuple) else tuple(x[:, i] for i in range(3))
-            for x in (_flat(o, shape), _flat(d, shape)))
+    o, d = (_unstack(_flat(x, shape)) for x in (o, d))
     t, hit, point, normal = _tile_loop(o, d, 0, n, args)
     return Hit(t=t.reshape(shape), hit=hit.reshape(shape), point=point.reshape(shape + (3,)),
                normal=normal.reshape(shape + (3,)))
@@ -638,7 +637,7 @@ def _tile_loop(o, d, start, m, args):
         # optimization_barrier does not survive XLA's CPU pipeline). The 1
         # comes from the data (s / s, s finite and >= 1), so that XLA cannot
         # fold it away, as it did from the loop index in a short loop.
-        if isinstance(o, tuple):  # components already (see _sharded_kernel)
+        if isinstance(o, tuple):  # components made before the loop (see _tiled_hit)
             od = [tuple(jax.lax.dynamic_slice_in_dim(c, start + at, tile) for c in x) for x in (o, d)]
         else:
             tiles = [jax.lax.dynamic_slice_in_dim(x, start + at, tile) for x in (o, d)]

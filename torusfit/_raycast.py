@@ -128,43 +128,40 @@ def raycast(
             d = np.concatenate([d, np.zeros((pad, 3), dtype)])
         return start, stop, kernel(torus, o, d)
 
-    def drain(s0, s1, res):
-        m = s1 - s0
+    def copy_out(s0, s1, res):
         for key, arr in zip(("t", "hit", "point", "normal"), res):
-            out[key][s0:s1] = np.asarray(arr)[:m]
-        if progress is not None:
-            progress(s1, n)
+            out[key][s0:s1] = np.asarray(arr)[: s1 - s0]
+        return s1
 
     workers = 1 if mesh is not None else min(cores(), -(-n // chunk))
     if workers > 1:
         # XLA on CPU runs the kernel's loop over tiles on one core: chunks
         # computed and copied out from one thread per core run at once.
-        def work(start):
-            s0, s1, res = launch(start)
-            for key, arr in zip(("t", "hit", "point", "normal"), res):
-                out[key][s0:s1] = np.asarray(arr)[: s1 - s0]
-            return s1
+        def begin(start):
+            return submit(workers, lambda: copy_out(*launch(start)))
 
-        pending = collections.deque()
-        for start in range(0, n, chunk):
-            pending.append(submit(workers, work, start))
-            if len(pending) > 2 * workers:
-                done = pending.popleft().result()
-                if progress is not None:
-                    progress(done, n)
-        while pending:
-            done = pending.popleft().result()
-            if progress is not None:
-                progress(done, n)
-        return out
+        def finish(future):
+            return future.result()
+    else:
+        # JAX dispatches asynchronously, so the CPU computes the next chunks
+        # while this one is copied out.
+        begin = launch
 
-    # Keep a few chunks in flight: JAX dispatches asynchronously, so the CPU
-    # computes the next chunks while this one is copied out.
+        def finish(launched):
+            return copy_out(*launched)
+
+    # A few chunks in flight; progress in order, from this thread.
     pending = collections.deque()
+
+    def finish_first():
+        done = finish(pending.popleft())
+        if progress is not None:
+            progress(done, n)
+
     for start in range(0, n, chunk):
-        pending.append(launch(start))
-        if len(pending) > 2:
-            drain(*pending.popleft())
+        pending.append(begin(start))
+        if len(pending) > 2 * workers:
+            finish_first()
     while pending:
-        drain(*pending.popleft())
+        finish_first()
     return out
