@@ -6,8 +6,9 @@ Run: ``python benchmarks/bench_fit.py [--n 25] [--quick] [--only NAME] [--no-pee
 (a thin entry point over this module; ``torusfit bench fit ...`` calls
 :func:`main`). Markdown tables are printed row by row.
 
-Families (160 x 120 scans, seeds ``0 .. n-1`` after skipping scans with fewer
-than 200 torus pixels; ``make_case(family, seed)`` rebuilds any scan):
+Families (160 x 120 scans, seeds ``0 .. n-1`` past each family's offset, or
+``K .. K+n-1`` with ``--seed K``, after skipping scans with fewer than 200
+torus pixels; ``make_case(family, seed)`` rebuilds any scan):
 
 * ``clean circular``: ``data_synth.random_scene`` full circular tori, Gaussian
   depth noise of 0.1% of the size (``R + max(r1, r2)``).
@@ -691,11 +692,12 @@ class Record:
     scans: list = dataclasses.field(default_factory=list)  # the depth scans fitted, for fit_many
 
 
-def run_family(name, fam: Family, n: int, peers: bool, cgal_ok: bool, log) -> Record:
+def run_family(name, fam: Family, n: int, peers: bool, cgal_ok: bool, log, first: int = 0) -> Record:
+    """Fits ``n`` scans of ``fam``, from seed ``fam.seed0 + first`` on."""
     rec = Record()
     elliptical = fam.model == "elliptical"
-    seed = fam.seed0
-    while len(rec.converged) < n and seed < fam.seed0 + 20 * n + 20:
+    seed = fam.seed0 + first
+    while len(rec.converged) < n and seed < fam.seed0 + first + 20 * n + 20:
         case = make_case(name, seed)
         seed += 1
         label = case.scan.label
@@ -986,6 +988,9 @@ def main(argv=None) -> int:
     parser.add_argument("--no-big", action="store_true", help="skip the 640 x 480 section")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs of the 640 x 480 fits")
     parser.add_argument("--verbose", action="store_true", help="one stderr line per scan")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="first seed of each family, after its own offset (default 0: the "
+                             "scans quoted in the README; another value draws other scans)")
     args = parser.parse_args(argv)
     n = args.n if args.n is not None else (3 if args.quick else 25)
     peers = not args.no_peers
@@ -1006,7 +1011,8 @@ def main(argv=None) -> int:
     print(f"- source: torusfit commit {_source_state()}")
     print("- Cramer-Rao bound: J = jax.jacfwd of intersect(...).t at the truth in float32; "
           "J^T W J and its inverse in float64 NumPy with scaled columns")
-    print(f"- {n} scans per family at {RES[0]} x {RES[1]}; warm: each compiled configuration's "
+    print(f"- {n} scans per family at {RES[0]} x {RES[1]}, from seed {args.seed} past each "
+          f"family's offset; warm: each compiled configuration's "
           "first fit untimed; errors are medians; success tolerances widened to 3 CRB sigma "
           "where larger (count in 'widened')")
     print(f"- peers: scipy {'on' if peers else 'off'}; CGAL: "
@@ -1016,7 +1022,7 @@ def main(argv=None) -> int:
     if selected:
         # data_synth.render of one scan against this benchmark's renderer
         c = make_case(next(iter(k for k in selected if k != "Embree mesh"), "clean circular"),
-                      next(iter(selected.values())).seed0)
+                      next(iter(selected.values())).seed0 + args.seed)
         ref_depth, ref_label = data_synth.render_clean(
             data_synth.Scene(torus=c.scan.truth, camera=c.scan.camera))
         own_depth, _ = _render_clean(data_synth.Scene(torus=c.scan.truth, camera=c.scan.camera))
@@ -1031,7 +1037,7 @@ def main(argv=None) -> int:
                  "r2", "s/fit (warm)", "RMS / CRB", "RMS / truth-start", "widened"])
     records = {}
     for name, fam in selected.items():
-        rec = run_family(name, fam, n, peers, cgal_reason is None, log)
+        rec = run_family(name, fam, n, peers, cgal_reason is None, log, args.seed)
         records[name] = rec
         _print_family_row(fam, rec)
 

@@ -8,9 +8,13 @@ Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
 2. The same solve again on all measurements, with the axis basis re-centred
    at that solution, without the gross outliers of that solution (beyond
    ``REJECT`` robust standard deviations) and the scale re-estimated from
-   the rest (with both passes on all measurements, one ``fori_loop``, so the
-   solver is compiled once).
-3. Uncertainty: the exact Jacobian of the raw residuals over the inliers at
+   the rest.
+3. With a robust loss, least squares on the measurements within
+   ``POLISH_BAND`` robust standard deviations of that solution (the polish:
+   fully efficient under Gaussian noise, where the robust losses keep 95%).
+   (Passes on all measurements run in one ``fori_loop``, so the solver is
+   compiled once.)
+4. Uncertainty: the exact Jacobian of the raw residuals over the inliers at
    the solution, in the reporting basis (see :class:`FitResult`).
 """
 
@@ -46,6 +50,13 @@ MIN_VALID = 50
 # The second pass keeps the residuals within this many robust standard
 # deviations, as do the reported inliers.
 REJECT = 3.0
+# With a robust loss a third pass refits by least squares the residuals
+# within this many robust standard deviations of the second's solution.
+POLISH_BAND = 5.0
+# ... as the robust loss with its scale this many robust standard
+# deviations: quadratic to 1 part in 10^4 over the band, and one compiled
+# solver serves all three passes.
+POLISH_SCALE = 1000.0
 # The parameters count as determined while the column-scaled Jacobian's
 # smallest singular value exceeds this many machine epsilons of its largest
 # (the covariance is then accurate to about 1%).
@@ -404,24 +415,37 @@ def fit_core(
         max_steps=max_steps,
     )
 
-    # 1-2. Two passes of one robust solve: the first from the start, with
-    # the noise scale of the start's residuals; the second with the axis
-    # basis re-centred at the first's solution and the scale re-estimated
-    # there. Above ``coarse`` measurements the first pass runs on an evenly
-    # strided subset of them (coarse to fine: it takes most of the steps,
-    # the second starts near the answer); else both run on all of them in
-    # one loop (traced and compiled once).
+    # 1-3. Passes of one robust solve: the first from the start, with the
+    # noise scale of the start's residuals; the second with the axis basis
+    # re-centred at the first's solution and the scale re-estimated there;
+    # with a robust loss, the polish. Above ``coarse`` measurements the first
+    # pass runs on an evenly strided subset of them (coarse to fine: it takes
+    # most of the steps, the others start near the answer); else all run on
+    # all of them in one loop (traced and compiled once).
     def one_pass(i, carry, data=data, valid=valid, settle_accepted=False):
         current, _, steps = carry
-        # With a robust loss the second pass drops gross outliers (beyond
-        # REJECT robust standard deviations of the first pass's solution):
-        # Huber's loss gives them a constant pull, which biases a fit with
-        # 10-30% of them. (The fit is then piecewise smooth in the data.)
         r = resid(current, *data, valid)
-        keep = jnp.abs(r) <= REJECT * robust_sigma(current, r, valid)
-        # The linear loss is plain least squares: it keeps every measurement.
-        mask = valid if loss == "linear" else jnp.where(i == 0, valid, valid & keep)
-        delta = scale_of(current, r, mask)
+        if loss == "linear":
+            # Plain least squares: it keeps every measurement.
+            mask = valid
+            delta = scale_of(current, r, mask)
+        else:
+            # The second pass drops gross outliers (beyond REJECT robust
+            # standard deviations of the first pass's solution): Huber's
+            # loss gives them a constant pull, which biases a fit with 10-30%
+            # of them. The third (the polish) fits by least squares what
+            # lies within POLISH_BAND of the second's: the robust loss has
+            # told the outliers apart, and on the rest least squares is the
+            # maximum-likelihood fit for Gaussian noise, where the robust
+            # losses keep 95% efficiency (on 20 Gaussian scans per family
+            # the second pass's parameters lay 0.2-0.4 standard errors RMS
+            # from a truth-started least-squares fit, the polish's 0.01-0.15).
+            # (The fit is then piecewise smooth in the data.)
+            polish = i == 2
+            sigma = robust_sigma(current, r, valid)
+            keep = jnp.abs(r) <= jnp.where(polish, POLISH_BAND, REJECT) * sigma
+            mask = jnp.where(i == 0, valid, valid & keep)
+            delta = jnp.where(polish, POLISH_SCALE * robust_sigma(current, r, mask), scale_of(current, r, mask))
         extent = current.R + current.r1 + jnp.linalg.norm(current.center - first)
         theta, status, k = solve(
             _params.to_theta(current, elliptical), current.axis, data, mask, delta,
@@ -430,6 +454,7 @@ def fit_core(
         new = _params.from_theta(theta, current.axis, elliptical)
         return new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32)
 
+    n_passes = 2 if loss == "linear" else 3
     start = _params.from_theta(_params.to_theta(init, elliptical), init.axis, elliptical)
     carry = (start, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
     n = valid.shape[0]
@@ -440,12 +465,13 @@ def fit_core(
         # where the robust Gauss-Newton steps converge linearly (each ~1/4
         # of the last): it also ends on an accepted step below the settle
         # size (what is left is ~1/4 of that).
-        torus, status, steps = one_pass(1, carry, settle_accepted=True)
+        fine = functools.partial(one_pass, settle_accepted=True)
+        torus, status, steps = jax.lax.fori_loop(1, n_passes, fine, carry)
     else:
-        torus, status, steps = jax.lax.fori_loop(0, 2, one_pass, carry)
+        torus, status, steps = jax.lax.fori_loop(0, n_passes, one_pass, carry)
     torus = _canonical_sign(torus, first if kind == "depth" else None)
 
-    # 3. Inliers, noise scale, covariance in the reporting basis: the
+    # 4. Inliers, noise scale, covariance in the reporting basis: the
     # residuals and their exact Jacobian from one evaluation (each row
     # depends on its own measurement only, so the non-inliers' rows are
     # zeroed afterwards).
