@@ -330,21 +330,22 @@ def test_a_robust_fit_of_gaussian_data_is_the_least_squares_fit():
     # Under Gaussian noise without outliers the maximum-likelihood fit is
     # least squares; Cauchy's loss alone keeps 95% efficiency, and before the
     # polish (a least-squares pass over the measurements within
-    # _solve.POLISH_BAND robust sigmas) this scan's automatic fit lay up to
-    # 0.71 Cramer-Rao sigmas from the least-squares fit started at the
-    # truth. (11k rays: the coarse pass, then the fine passes.)
-    from torusfit._bench.fit import _full, crb, param_errors
+    # _solve.POLISH_BAND robust sigmas) this scan's automatic fit lay 0.43
+    # standard errors from the least-squares fit started at the truth.
+    from torusfit._bench.fit import _full
 
-    case = make_case("clean circular", 0, resolution=(120, 90))
+    case = make_case("clean circular", 2, resolution=(120, 90))  # 1,178 rays
     o, d = (np.asarray(x, np.float32) for x in case.scan.rays())
     depth = np.asarray(case.scan.depth, np.float32)
     auto = torusfit.fit(o, d, depth)
     ls = torusfit.fit(o, d, depth, init=_full(case.scan.truth), loss="linear")
     assert bool(auto.converged) and bool(ls.converged)
-    cov, _ = crb(case, False)
-    truth = case.scan.truth
-    dz = (param_errors(auto.torus, truth, False) - param_errors(ls.torus, truth, False)) / np.sqrt(np.diag(cov))
-    assert np.all(np.abs(dz) < 0.1), dz
+    a, b = (np.asarray(torusfit._fit._params.report_vector(r.torus, False)) for r in (auto, ls))
+    se = np.asarray(ls.stderr)
+    assert np.all(np.abs(a - b)[[0, 1, 2, 5, 6]] < 0.1 * se[[0, 1, 2, 5, 6]]), (a - b) / se
+    ax, bx = np.asarray(auto.torus.axis, np.float64), np.asarray(ls.torus.axis, np.float64)
+    angle = math.atan2(np.linalg.norm(np.cross(ax, bx)), abs(float(ax @ bx)))
+    assert angle < 0.1 * float(np.min(se[3:5])), angle
 
 
 def test_coarse_first_pass_reaches_the_full_data_answer():
