@@ -9,9 +9,10 @@ Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
    at that solution, without the gross outliers of that solution (beyond
    ``REJECT`` robust standard deviations) and the scale re-estimated from
    the rest.
-3. With a robust loss, least squares on the measurements within
-   ``POLISH_BAND`` robust standard deviations of that solution (the polish:
-   fully efficient under Gaussian noise, where the robust losses keep 95%).
+3. With a robust loss, the polish: the measurements within ``POLISH_BAND``
+   robust standard deviations of that solution, refitted with the loss's
+   scale at ``POLISH_SCALE`` of them (99.4% efficiency under Gaussian noise
+   rather than the default scale's 95%).
    (Passes on all measurements run in one ``fori_loop``, so the solver is
    compiled once.)
 4. Uncertainty: the exact Jacobian of the raw residuals over the inliers at
@@ -50,13 +51,13 @@ MIN_VALID = 50
 # The second pass keeps the residuals within this many robust standard
 # deviations, as do the reported inliers.
 REJECT = 3.0
-# With a robust loss a third pass refits by least squares the residuals
-# within this many robust standard deviations of the second's solution.
+# With a robust loss a third pass (the polish) refits the residuals within
+# this many robust standard deviations of the second's solution ...
 POLISH_BAND = 5.0
-# ... as the robust loss with its scale this many robust standard
-# deviations: quadratic to 1 part in 10^4 over the band, and one compiled
-# solver serves all three passes.
-POLISH_SCALE = 1000.0
+# ... with the loss's scale at this many robust standard deviations (Cauchy's
+# default is 2.385): 99.4% efficiency under Gaussian noise rather than 95%,
+# and one compiled solver serves all three passes.
+POLISH_SCALE = 5.0
 # The parameters count as determined while the column-scaled Jacobian's
 # smallest singular value exceeds this many machine epsilons of its largest
 # (the covariance is then accurate to about 1%).
@@ -433,13 +434,15 @@ def fit_core(
             # The second pass drops gross outliers (beyond REJECT robust
             # standard deviations of the first pass's solution): Huber's
             # loss gives them a constant pull, which biases a fit with 10-30%
-            # of them. The third (the polish) fits by least squares what
-            # lies within POLISH_BAND of the second's: the robust loss has
-            # told the outliers apart, and on the rest least squares is the
-            # maximum-likelihood fit for Gaussian noise, where the robust
-            # losses keep 95% efficiency (on 20 Gaussian scans per family
-            # the second pass's parameters lay 0.2-0.4 standard errors RMS
-            # from a truth-started least-squares fit, the polish's 0.01-0.15).
+            # of them. The third (the polish) refits what lies within
+            # POLISH_BAND of the second's with the loss's scale widened to
+            # POLISH_SCALE: the robust loss has told the outliers apart, and
+            # under Gaussian noise its default scale keeps 95% efficiency (on
+            # 20 Gaussian scans per family the second pass's parameters lay
+            # 0.2-0.4 standard errors RMS from a truth-started least-squares
+            # fit). Least squares over the band (a scale of 1000) came
+            # closer still, but it let the Kinect scans' flying pixels pull
+            # two small, far elbow segments out of tolerance.
             # (The fit is then piecewise smooth in the data.)
             polish = i == 2
             sigma = robust_sigma(current, r, valid)
