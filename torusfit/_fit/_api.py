@@ -713,7 +713,9 @@ def fit(
             segment) where Huber's still pulls at them with a constant
             force; both are 95% efficient for Gaussian noise.
         loss_scale: where the loss turns robust, in depth units (a positive
-            number); ``None`` estimates it from the residuals (MAD).
+            number), kept as given; ``None`` estimates it from the residuals
+            (MAD) and ends with the polish (a refit of the residuals within 5
+            robust sigmas at a scale of 5 of them: see the README).
         solver: ``"levenberg-marquardt"``, ``"dogleg"`` or ``"gauss-newton"``
             (optimistix).
         backend: ``"optimistix"`` or ``"jaxopt"`` (Levenberg-Marquardt only;

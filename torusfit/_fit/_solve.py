@@ -9,7 +9,7 @@ Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
    at that solution, without the gross outliers of that solution (beyond
    ``REJECT`` robust standard deviations) and the scale re-estimated from
    the rest.
-3. With a robust loss, the polish: the measurements within ``POLISH_BAND``
+3. With a robust loss and an estimated scale, the polish: the measurements within ``POLISH_BAND``
    robust standard deviations of that solution, refitted with the loss's
    scale at ``POLISH_SCALE`` of them (99.4% efficiency under Gaussian noise
    rather than the default scale's 95%).
@@ -378,7 +378,8 @@ def fit_core(
         key: a ``jax.random`` key (reserved for randomised stages; the
             current stages are deterministic).
         loss_scale: where the robust loss turns from quadratic to robust, in
-            residual units; ``None`` estimates it (MAD of the residuals).
+            residual units, in every pass; ``None`` estimates it (MAD of the
+            residuals) and adds the polish (stage 3).
         kind, model, loss, solver, backend, max_steps: as :func:`torusfit.fit`.
         coarse: with more than this many measurements the first pass runs
             on this many of them, evenly strided (coarse to fine); the second
@@ -457,7 +458,8 @@ def fit_core(
         new = _params.from_theta(theta, current.axis, elliptical)
         return new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32)
 
-    n_passes = 2 if loss == "linear" else 3
+    # (A given loss_scale is kept in every pass: no polish then.)
+    n_passes = 2 if loss == "linear" or loss_scale is not None else 3
     start = _params.from_theta(_params.to_theta(init, elliptical), init.axis, elliptical)
     carry = (start, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
     n = valid.shape[0]
