@@ -992,6 +992,8 @@ def main(argv=None) -> int:
                         help="first seed of each family, after its own offset (default 0: the "
                              "scans quoted in the README; another value draws other scans)")
     args = parser.parse_args(argv)
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0 (seeds of numpy's generator), got {args.seed}")
     n = args.n if args.n is not None else (3 if args.quick else 25)
     peers = not args.no_peers
     t_start = time.perf_counter()

@@ -407,10 +407,10 @@ def fit_core(
         """MAD scale of the residuals ``r`` over ``mask``, floored at 1e-7 of the size."""
         return jnp.maximum(mad_scale(r, mask), 1e-7 * (torus.R + torus.r1))
 
-    def scale_of(torus, r, mask):
+    def scale_of(torus, r, mask, tuning=_TUNING[loss]):
         if loss_scale is not None:
             return jnp.asarray(loss_scale, dtype)
-        return _TUNING[loss] * robust_sigma(torus, r, mask)
+        return tuning * robust_sigma(torus, r, mask)
 
     solve = functools.partial(
         _solve, kind=kind, elliptical=elliptical, loss=loss, solver=solver, backend=backend,
@@ -449,7 +449,7 @@ def fit_core(
             sigma = robust_sigma(current, r, valid)
             keep = jnp.abs(r) <= jnp.where(polish, POLISH_BAND, REJECT) * sigma
             mask = jnp.where(i == 0, valid, valid & keep)
-            delta = jnp.where(polish, POLISH_SCALE * robust_sigma(current, r, mask), scale_of(current, r, mask))
+            delta = scale_of(current, r, mask, jnp.where(polish, POLISH_SCALE, _TUNING[loss]))
         extent = current.R + current.r1 + jnp.linalg.norm(current.center - first)
         theta, status, k = solve(
             _params.to_theta(current, elliptical), current.axis, data, mask, delta,
