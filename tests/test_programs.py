@@ -128,3 +128,35 @@ def test_programs_with_compiler_options_also_run_inside_jit_and_vmap(cache_dir):
     assert float(square(jnp.arange(3.0))) == 5.0
     np.testing.assert_allclose(jax.grad(square)(jnp.arange(3.0)), [0.0, 2.0, 4.0])
     assert float(jax.jit(square)(jnp.arange(3.0))) == 5.0
+
+
+def test_threads_calling_a_program_first_at_once_make_it_once(cache_dir):
+    """fit_many's threads call the fit's programs for the first time together:
+    one of them must export (and compile) a program while the others wait
+    for it, not each make its own copy."""
+    import threading
+    import time
+
+    def slow_to_trace(x):
+        time.sleep(0.3)  # tracing; the threads all arrive inside this window
+        return x * 2
+
+    prog = StoredProgram(slow_to_trace, "slow")
+    made = []
+    export = prog._export
+    prog._export = lambda *a: made.append(1) or export(*a)
+    start = threading.Barrier(3)
+    outs = [None] * 3
+
+    def call(i):
+        start.wait()
+        outs[i] = prog(jnp.full(4, float(i)))
+
+    threads = [threading.Thread(target=call, args=(i,)) for i in range(3)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert len(made) == 1
+    for i, out in enumerate(outs):
+        np.testing.assert_array_equal(out, np.full(4, 2.0 * i))

@@ -31,6 +31,7 @@ import os
 import pickle
 import re
 import tempfile
+import threading
 import warnings
 from pathlib import Path
 
@@ -140,6 +141,10 @@ class StoredProgram:
                           if k in params and params[k].default is not inspect.Parameter.empty}
         self._loaded: dict[str, _Program] = {}
         self._failed: set[str] = set()
+        # Threads that call a key first at once (fit_many's) get one program
+        # object, read or exported by one of them (tracing holds the GIL
+        # anyway), and its jit then compiles it once for all of them.
+        self._making = threading.Lock()
         functools.update_wrapper(self, fun)
 
     def __getattr__(self, attr):
@@ -173,19 +178,29 @@ class StoredProgram:
         key = hashlib.sha256(ident.encode()).hexdigest()[:32]
         if key in self._failed:
             return self._jit(*args, **kwargs, **static)
-        program = self._loaded.get(key) or self._read(directory, key)
+        program = self._loaded.get(key) or self._program(directory, key, tree, key_flags, impls, specs, static)
         if program is None:
-            program = self._export(directory, key, tree, key_flags, impls, specs, static)
-            if program is None:
-                return self._jit(*args, **kwargs, **static)
+            return self._jit(*args, **kwargs, **static)
         flat = [jax.random.key_data(x) if k else x for x, k in zip(leaves, key_flags)]
         try:
             out = program.call(*flat)
         except (TypeError, ValueError):  # an artefact that does not fit these arguments after all
             self._failed.add(key)
+            self._loaded.pop(key, None)
             return self._jit(*args, **kwargs, **static)
-        self._loaded[key] = program
         return jax.tree.unflatten(program.out_tree, out)
+
+    def _program(self, directory, key, tree, key_flags, impls, specs, static) -> _Program | None:
+        """The key's program, read from the store or else exported (and
+        stored), made by one thread at a time; ``None`` where it cannot be."""
+        with self._making:
+            program = self._loaded.get(key)  # made by another thread meanwhile
+            if program is None:
+                program = self._read(directory, key) or self._export(
+                    directory, key, tree, key_flags, impls, specs, static)
+                if program is not None:
+                    self._loaded[key] = program
+            return program
 
     def _path(self, directory: Path, key: str) -> Path:
         return directory / f"{self._name}-{key}.pkl"
