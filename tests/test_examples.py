@@ -15,6 +15,13 @@ from pathlib import Path
 
 import pytest
 
+# The examples and the README's blocks run on one worker, one after the
+# other (pyproject's --dist loadgroup). Some fit scans of the same shapes
+# (examples/fit_depth_scan.py and the README's first Python block), so a
+# later process reads an earlier one's programs from the session's
+# compilation cache (conftest) instead of compiling them at the same time.
+pytestmark = pytest.mark.xdist_group("fresh-processes")
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
 SMALL_RAYS = ["--rays", "200000"]

@@ -350,6 +350,7 @@ def test_a_robust_fit_of_gaussian_data_is_the_least_squares_fit():
     assert angle < 0.25 * float(np.min(se[3:5])), angle
 
 
+@SHARED_F32
 def test_coarse_first_pass_reaches_the_full_data_answer():
     # A first pass on a strided subset (coarse to fine) must not change the
     # answer: the second pass refits all measurements from there.

@@ -22,6 +22,10 @@ from torusfit._programs import FEW_LOOPS
 from torusfit._fit._init import initial_guess, initial_guess_from_depth
 from torusfit._fit._normals import normals_at_pixels, normals_from_depth, normals_from_points
 
+# One worker runs the module (pyproject's --dist loadgroup), so each start
+# program below compiles once: the scenarios share their shapes.
+pytestmark = pytest.mark.xdist_group("init")
+
 # --------------------------------------------------------------------------- synthetic scans
 
 

@@ -18,6 +18,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+# With the examples (see tests/test_examples.py).
+pytestmark = pytest.mark.xdist_group("fresh-processes")
+
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 CI = ROOT / ".ci" / "run"

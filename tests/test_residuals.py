@@ -11,6 +11,10 @@ import jax.numpy as jnp
 import torusfit
 from torusfit._fit._residuals import depth_residuals
 
+# One worker runs the module (pyproject's --dist loadgroup): its tests
+# compile the same residual programs.
+pytestmark = pytest.mark.xdist_group("residuals")
+
 R, r = 1.0, 0.3
 TORUS = torusfit.Torus.circular([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], R, r)
 # Rays along +x at height y above the equatorial plane, seen past the tube's
