@@ -3,20 +3,21 @@
 Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
 
 1. A robust solve from the start, with the noise scale from the start's
-   residuals (MAD); on an evenly strided subset of ``coarse`` measurements
-   when there are more (coarse to fine).
-2. The same solve again on all measurements, with the axis basis re-centred
-   at that solution, without the gross outliers of that solution (beyond
-   ``REJECT`` robust standard deviations) and the scale re-estimated from
-   the rest.
+   residuals (MAD).
+2. The same solve again, with the axis basis re-centred at that solution,
+   without the gross outliers of that solution (beyond ``REJECT`` robust
+   standard deviations) and the scale re-estimated from the rest.
 3. With a robust loss and an estimated scale, the polish: the measurements within ``POLISH_BAND``
    robust standard deviations of that solution, refitted with the loss's
    scale at ``POLISH_SCALE`` of them (99.4% efficiency under Gaussian noise
    rather than the default scale's 95%).
-   (Passes on all measurements run in one ``fori_loop``, so the solver is
-   compiled once.)
 4. Uncertainty: the exact Jacobian of the raw residuals over the inliers at
    the solution, in the reporting basis (see :class:`FitResult`).
+
+With more than ``coarse`` measurements every pass but the last runs on an
+evenly strided subset of ``coarse`` of them (coarse to fine), the last and
+the uncertainty on all. Passes on the same measurements run in one
+``fori_loop``, so each solver is compiled once.
 """
 
 from __future__ import annotations
@@ -381,9 +382,9 @@ def fit_core(
             residual units, in every pass; ``None`` estimates it (MAD of the
             residuals) and adds the polish (stage 3).
         kind, model, loss, solver, backend, max_steps: as :func:`torusfit.fit`.
-        coarse: with more than this many measurements the first pass runs
-            on this many of them, evenly strided (coarse to fine); the second
-            pass and the uncertainty always use all of them.
+        coarse: with more than this many measurements every pass but the
+            last runs on this many of them, evenly strided (coarse to fine);
+            the last pass and the uncertainty always use all of them.
 
     Returns:
         A :class:`FitResult` (``inliers`` of shape ``(N,)``, ``seconds`` NaN).
@@ -420,10 +421,10 @@ def fit_core(
     # 1-3. Passes of one robust solve: the first from the start, with the
     # noise scale of the start's residuals; the second with the axis basis
     # re-centred at the first's solution and the scale re-estimated there;
-    # with a robust loss, the polish. Above ``coarse`` measurements the first
-    # pass runs on an evenly strided subset of them (coarse to fine: it takes
-    # most of the steps, the others start near the answer); else all run on
-    # all of them in one loop (traced and compiled once).
+    # with a robust loss, the polish. Above ``coarse`` measurements all but
+    # the last run on an evenly strided subset of them (coarse to fine: they
+    # take most of the steps, the last starts near the answer); else all run
+    # on all of them in one loop (traced and compiled once).
     def one_pass(i, carry, data=data, valid=valid, settle_accepted=False):
         current, _, steps = carry
         r = resid(current, *data, valid)
@@ -464,14 +465,16 @@ def fit_core(
     carry = (start, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
     n = valid.shape[0]
     if n > coarse:
+        # All passes but the last on the subset (one loop: one compiled
+        # solver), the last on all measurements. It starts within a few
+        # standard errors of its optimum, where the robust Gauss-Newton
+        # steps converge linearly (each ~1/4 of the last): it also ends on
+        # an accepted step below the settle size (what is left is ~1/4 of
+        # that).
         sub = jnp.arange(coarse) * (n // coarse)
-        carry = one_pass(0, carry, jax.tree_util.tree_map(lambda x: x[sub], data), valid[sub])
-        # The fine pass starts within a few standard errors of its optimum,
-        # where the robust Gauss-Newton steps converge linearly (each ~1/4
-        # of the last): it also ends on an accepted step below the settle
-        # size (what is left is ~1/4 of that).
-        fine = functools.partial(one_pass, settle_accepted=True)
-        torus, status, steps = jax.lax.fori_loop(1, n_passes, fine, carry)
+        subset = functools.partial(one_pass, data=jax.tree_util.tree_map(lambda x: x[sub], data), valid=valid[sub])
+        carry = jax.lax.fori_loop(0, n_passes - 1, subset, carry)
+        torus, status, steps = one_pass(n_passes - 1, carry, settle_accepted=True)
     else:
         torus, status, steps = jax.lax.fori_loop(0, n_passes, one_pass, carry)
     torus = _canonical_sign(torus, first if kind == "depth" else None)
