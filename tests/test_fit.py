@@ -353,7 +353,7 @@ def test_a_robust_fit_of_gaussian_data_is_the_least_squares_fit():
 @SHARED_F32
 def test_coarse_first_pass_reaches_the_full_data_answer():
     # A first pass on a strided subset (coarse to fine) must not change the
-    # answer: the second pass refits all measurements from there.
+    # answer: the last pass (the polish) refits all measurements from there.
     scan = data_synth.synth("random", seed=0)  # Gaussian noise, ~2800 rays
     o, d = scan.rays()
     z = np.asarray(scan.depth, np.float32).reshape(-1)
