@@ -442,6 +442,35 @@ def test_tiled_batches_match_the_single_pass_kernel(dtype):
     np.testing.assert_array_equal(np.asarray(tiled.point)[~h], 0)
 
 
+def test_small_batches_of_other_sizes_share_one_compiled_kernel():
+    # Concrete batches of up to two tiles against one torus are padded to a
+    # bucket (a quarter of a power of two): batches of 1,025-1,280 rays in
+    # any shape run one kernel, whose hits and t are those of the kernel
+    # compiled for the batch's own shape (to rounding).
+    from torusfit import _intersect as I
+
+    T = _torus(np.float32, r1=0.3)
+    rng = np.random.default_rng(4)
+    rays = []
+    for shape in [(1100,), (2, 33, 17), (1025,), (1279,)]:
+        o = (rng.normal(size=shape + (3,)) * 2.5).astype(np.float32)
+        rays.append((o, (rng.normal(size=shape + (3,)) * 0.5 - 0.2 * o).astype(np.float32)))
+    before = I._hit_jit._cache_size()
+    hits = [intersect(T, o, d) for o, d in rays]
+    assert I._hit_jit._cache_size() - before == 1
+    for (o, d), h in zip(rays, hits):
+        assert h.t.shape == o.shape[:-1] and h.point.shape == o.shape
+        args, shape, _ = I._prepare(T, o, d, 0.0, math.inf, "test")
+        own = I._hit_jit(shape, *args)
+        np.testing.assert_array_equal(np.asarray(h.hit), np.asarray(own.hit))
+        hit = np.asarray(h.hit)
+        assert 0.1 < hit.mean() < 0.9
+        np.testing.assert_allclose(np.asarray(h.t)[hit], np.asarray(own.t)[hit], rtol=4e-6)
+        np.testing.assert_array_equal(np.asarray(h.normal)[~hit], 0)
+    assert [I._bucket(n) for n in (1, 1024, 1025, 1280, 1281, 2048, 2049, 65536)] == [
+        1024, 1024, 1280, 1280, 1536, 2048, 2560, 65536]
+
+
 def test_raycast_chunks_match_intersect_and_report_progress():
     # raycast computes chunks from one thread per core and copies each into
     # the numpy outputs; every ray must land where intersect puts it, given

@@ -508,7 +508,52 @@ def intersect(
         if k > 1:
             return _threaded_hit(shape, n, k, args)
         return _tiled_hit(shape, n, args)
+    if shared and n > 0 and not any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return _bucketed_hit(shape, n, args)
     return _hit_jit(shape, *args)
+
+
+def _bucket(n: int) -> int:
+    """The number of rays a small concrete batch of ``n`` is padded to: 1024
+    at least, else the next multiple of a quarter of the power of two below
+    ``n`` (so padding adds at most a quarter)."""
+    if n <= 1024:
+        return 1024
+    step = 1 << ((n - 1).bit_length() - 3)
+    return -(-n // step) * step
+
+
+def _bucketed_hit(shape, n, args):
+    """The kernel on concrete rays against one torus, flattened and padded
+    to :func:`_bucket`'s size (repeating the last ray): batches of other
+    shapes and sizes share one compiled kernel (it took 1.9 s to compile),
+    and only the small programs that pad and crop are compiled per shape.
+    The kernel works ray by ray; a kernel compiled for another length may
+    round differently (measured: ``t`` within 7e-7 relative on 2% of the
+    rays, no hit decided otherwise), and a batch always gets its bucket's."""
+    C, A, R, r1, r2, o, d, t_min, t_max, segment = args
+    m = _bucket(n)
+    o, d = _padded_rays(shape, m, o, d)
+    return _cropped(shape, _hit_jit((m,), C, A, R, r1, r2, o, d, t_min, t_max, segment))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _padded_rays(shape, m, o, d):
+    """Rays broadcast to ``shape``, flattened to ``(N, 3)`` (or flat
+    components) and padded to ``m`` rays with copies of the last."""
+    n = math.prod(shape)
+
+    def pad(x):
+        return jnp.pad(x, ((0, m - n),) + ((0, 0),) * (x.ndim - 1), mode="edge")
+
+    return tuple(tuple(map(pad, x)) if isinstance(x, tuple) else pad(x) for x in (_flat(o, shape), _flat(d, shape)))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _cropped(shape, h: Hit) -> Hit:
+    """The first ``prod(shape)`` rays of a flat :class:`Hit`, in ``shape``."""
+    n = math.prod(shape)
+    return jax.tree.map(lambda x: x[:n].reshape(shape + x.shape[1:]), h)
 
 
 def _parts(n, leaves) -> int:
