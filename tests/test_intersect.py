@@ -444,15 +444,16 @@ def test_tiled_batches_match_the_single_pass_kernel(dtype):
 
 def test_small_batches_of_other_sizes_share_one_compiled_kernel():
     # Concrete batches of up to two tiles against one torus are padded to a
-    # bucket (a quarter of a power of two): batches of 1,025-1,280 rays in
-    # any shape run one kernel, whose hits and t are those of the kernel
-    # compiled for the batch's own shape (to rounding).
+    # bucket (powers of two up to 8,192 rays, then quarters of one): batches
+    # of 1,025-2,048 rays in any shape run one kernel,
+    # whose hits and t are those of the kernel compiled for the batch's own
+    # shape (to rounding).
     from torusfit import _intersect as I
 
     T = _torus(np.float32, r1=0.3)
     rng = np.random.default_rng(4)
     rays = []
-    for shape in [(1100,), (2, 33, 17), (1025,), (1279,)]:
+    for shape in [(1100,), (2, 33, 17), (1025,), (2048,), (40, 50)]:
         o = (rng.normal(size=shape + (3,)) * 2.5).astype(np.float32)
         rays.append((o, (rng.normal(size=shape + (3,)) * 0.5 - 0.2 * o).astype(np.float32)))
     before = I._hit_jit._cache_size()
@@ -467,8 +468,9 @@ def test_small_batches_of_other_sizes_share_one_compiled_kernel():
         assert 0.1 < hit.mean() < 0.9
         np.testing.assert_allclose(np.asarray(h.t)[hit], np.asarray(own.t)[hit], rtol=4e-6)
         np.testing.assert_array_equal(np.asarray(h.normal)[~hit], 0)
-    assert [I._bucket(n) for n in (1, 1024, 1025, 1280, 1281, 2048, 2049, 65536)] == [
-        1024, 1024, 1280, 1280, 1536, 2048, 2560, 65536]
+    sizes = (1, 1024, 1025, 2048, 2049, 8192, 8193, 33000, 65536)
+    assert [I._bucket(n) for n in sizes] == [1024, 1024, 2048, 2048, 4096, 8192, 10240, 40960, 65536]
+    assert len({I._bucket(n) for n in range(1, 2 * I._TILE + 1)}) == 16
 
 
 def test_raycast_chunks_match_intersect_and_report_progress():

@@ -514,11 +514,14 @@ def intersect(
 
 
 def _bucket(n: int) -> int:
-    """The number of rays a small concrete batch of ``n`` is padded to: 1024
-    at least, else the next multiple of a quarter of the power of two below
-    ``n`` (so padding adds at most a quarter)."""
-    if n <= 1024:
-        return 1024
+    """The number of rays a small concrete batch of ``n`` is padded to: the
+    next power of two up to 8,192 (1,024 at least), above that the next
+    multiple of a quarter of the power of two below. Sixteen sizes cover
+    batches of up to two tiles; padding costs at most 0.4 ms up to 8,192
+    rays and a quarter of the batch's time above, a new size a compilation
+    (2-3 s)."""
+    if n <= 8192:
+        return max(1024, 1 << (n - 1).bit_length())
     step = 1 << ((n - 1).bit_length() - 3)
     return -(-n // step) * step
 
@@ -526,8 +529,9 @@ def _bucket(n: int) -> int:
 def _bucketed_hit(shape, n, args):
     """The kernel on concrete rays against one torus, flattened and padded
     to :func:`_bucket`'s size (repeating the last ray): batches of other
-    shapes and sizes share one compiled kernel (it took 1.9 s to compile),
-    and only the small programs that pad and crop are compiled per shape.
+    shapes and sizes share one compiled kernel (2-3 s to compile), and
+    only the small programs that pad and crop are compiled per shape
+    (0.1-0.2 s).
     The kernel works ray by ray; a kernel compiled for another length may
     round differently (measured: ``t`` within 7e-7 relative on 2% of the
     rays, no hit decided otherwise), and a batch always gets its bucket's."""
