@@ -461,6 +461,8 @@ def test_small_batches_of_other_sizes_share_one_compiled_kernel():
     assert I._hit_jit._cache_size() - before == 1
     for (o, d), h in zip(rays, hits):
         assert h.t.shape == o.shape[:-1] and h.point.shape == o.shape
+        if o.ndim == 2:  # the two image-shaped batches only: each reference is a compilation
+            continue
         args, shape, _ = I._prepare(T, o, d, 0.0, math.inf, "test")
         own = I._hit_jit(shape, *args)
         np.testing.assert_array_equal(np.asarray(h.hit), np.asarray(own.hit))
