@@ -140,21 +140,29 @@ def test_the_continuation_on_the_missing_rays_alone_matches_all_rays(miss_share,
     valid = np.ones(n, bool)
     theta = _params.to_theta(TORUS, False)
 
-    def rays(sl):
-        return [jnp.asarray(x[sl]) for x in (o, d, depth, valid)]
+    def rays(k=None):
+        """All rays, or the batch of 1,024 from ``k`` (the last one padded
+        with invalid rays: one shape, one compilation)."""
+        if k is None:
+            return [jnp.asarray(x) for x in (o, d, depth, valid)]
+        idx = np.minimum(np.arange(k, k + 1024), n - 1)
+        return [jnp.asarray(x[idx]) for x in (o, d, depth)] + [jnp.asarray(k + np.arange(1024) < n)]
 
-    whole = _residuals_and_jacobian(theta, *rays(slice(None)))
-    parts = [_residuals_and_jacobian(theta, *rays(slice(k, k + 1024))) for k in range(0, n, 1024)]
-    J, res = whole
-    J_parts = np.concatenate([p[0] for p in parts])
-    r_parts = np.concatenate([p[1] for p in parts])
+    def in_batches(f):
+        """``f`` on each batch, cut back to the batch's own rays and joined."""
+        out = [jax.tree.map(lambda x: np.asarray(x)[: n - k], f(*rays(k))) for k in range(0, n, 1024)]
+        return jax.tree.map(lambda *xs: np.concatenate(xs), *out)
+
+    J, res = _residuals_and_jacobian(theta, *rays())
+    J_parts, r_parts = in_batches(lambda *a: _residuals_and_jacobian(theta, *a))
     hit = np.asarray(torusfit.intersect(TORUS, o, d).hit)
     assert 0.05 < 1 - hit.mean() < 0.7  # both regimes of the gathered path are exercised
     np.testing.assert_allclose(np.asarray(res), r_parts, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(J), J_parts, rtol=1e-4, atol=1e-5)
 
+    @jax.jit  # (op by op, the gradient took most of the test's time)
     def depth_grad(o, d, z, v):
         return jax.grad(lambda z: jnp.sum(jnp.sin(depth_residuals(TORUS, o, d, z, v))))(z)
 
-    g_parts = np.concatenate([depth_grad(*rays(slice(k, k + 1024))) for k in range(0, n, 1024)])
-    np.testing.assert_allclose(np.asarray(depth_grad(*rays(slice(None)))), g_parts, rtol=1e-5, atol=1e-6)
+    g_parts = in_batches(depth_grad)
+    np.testing.assert_allclose(np.asarray(depth_grad(*rays())), g_parts, rtol=1e-5, atol=1e-6)
