@@ -499,7 +499,8 @@ def intersect(
     shared = all(jnp.ndim(x) == (1 if x is C or x is A else 0) for x in (C, A, R, r1, r2, t_min, t_max))
     if segment is not None:
         shared = shared and all(jnp.ndim(x) == e for x, e in zip(segment, (1, 0)))
-    if shared and n > 1 and not any(isinstance(x, jax.core.Tracer) for x in leaves):
+    concrete = not any(isinstance(x, jax.core.Tracer) for x in leaves)
+    if shared and n > 1 and concrete:
         mesh = ray_mesh()
         if mesh is not None:
             return _sharded_hit(mesh, shape, n, args)
@@ -508,7 +509,7 @@ def intersect(
         if k > 1:
             return _threaded_hit(shape, n, k, args)
         return _tiled_hit(shape, n, args)
-    if shared and n > 0 and not any(isinstance(x, jax.core.Tracer) for x in leaves):
+    if shared and concrete and 0 < n and shape != (_bucket(n),):
         return _bucketed_hit(shape, n, args)
     return _hit_jit(shape, *args)
 
@@ -519,7 +520,8 @@ def _bucket(n: int) -> int:
     multiple of a quarter of the power of two below. Sixteen sizes cover
     batches of up to two tiles; padding costs at most 0.4 ms up to 8,192
     rays and a quarter of the batch's time above, a new size a compilation
-    (2-3 s)."""
+    (2-3 s). (The fit's sizes, ``torusfit._fit._api._bucket``, are these
+    with a floor.)"""
     if n <= 8192:
         return max(1024, 1 << (n - 1).bit_length())
     step = 1 << ((n - 1).bit_length() - 3)
@@ -534,7 +536,8 @@ def _bucketed_hit(shape, n, args):
     (0.1-0.2 s).
     The kernel works ray by ray; a kernel compiled for another length may
     round differently (measured: ``t`` within 7e-7 relative on 2% of the
-    rays, no hit decided otherwise), and a batch always gets its bucket's."""
+    rays, no hit decided otherwise), and a batch always gets its bucket's.
+    (A flat batch of a bucket's size runs the kernel as it is.)"""
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
     m = _bucket(n)
     o, d = _padded_rays(shape, m, o, d)

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._intersect import _bucket as _ray_bucket
 from .._sharding import padded_size, ray_mesh, shard_rays
 from .._threads import map_in_threads
 from .._programs import FEW_LOOPS, stored_jit
@@ -346,13 +347,10 @@ def _bucket(n: int) -> int:
     scans (a small, far torus: a solver step on them then costs a fifth of
     one at 4096), else at least 4096, and above 8192 a multiple of a quarter
     of the power of two below (20480 for 19200 rays), so padding wastes at
-    most a quarter of the work rather than half."""
-    if n <= 1024:
-        return 1024
-    if n <= 8192:
-        return max(4096, 1 << (n - 1).bit_length())
-    step = 1 << (n.bit_length() - 3)
-    return -(-n // step) * step
+    most a quarter of the work rather than half: the intersector's size
+    classes (:func:`torusfit._intersect._bucket`) with 4096 as the floor
+    above 1024."""
+    return 1024 if n <= 1024 else max(4096, _ray_bucket(n))
 
 
 def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResult:
