@@ -442,13 +442,26 @@ def test_tiled_batches_match_the_single_pass_kernel(dtype):
     np.testing.assert_array_equal(np.asarray(tiled.point)[~h], 0)
 
 
-def test_small_batches_of_other_sizes_share_one_compiled_kernel():
+def test_small_batches_of_other_sizes_share_one_compiled_kernel(monkeypatch):
     # Concrete batches of up to two tiles against one torus are padded to a
     # bucket (powers of two up to 8,192 rays, then quarters of one): batches
     # of 1,025-2,048 rays in any shape run one kernel,
     # whose hits and t are those of the kernel compiled for the batch's own
     # shape (to rounding).
     from torusfit import _intersect as I
+    from torusfit._programs import store_dir
+
+    # The test session keeps programs on disk (conftest), so the kernel is a
+    # stored program: record which programs the calls ask the store for.
+    assert store_dir() is not None
+    keys = []
+    key_of = I._hit_stored._key
+
+    def spy(*a, **k):
+        keys.append(key_of(*a, **k)[0])
+        return key_of(*a, **k)
+
+    monkeypatch.setattr(I._hit_stored, "_key", spy)
 
     T = _torus(np.float32, r1=0.3)
     rng = np.random.default_rng(4)
@@ -456,9 +469,8 @@ def test_small_batches_of_other_sizes_share_one_compiled_kernel():
     for shape in [(1100,), (2, 33, 17), (1025,), (2048,), (40, 50)]:
         o = (rng.normal(size=shape + (3,)) * 2.5).astype(np.float32)
         rays.append((o, (rng.normal(size=shape + (3,)) * 0.5 - 0.2 * o).astype(np.float32)))
-    before = I._hit_jit._cache_size()
     hits = [intersect(T, o, d) for o, d in rays]
-    assert I._hit_jit._cache_size() - before == 1
+    assert len(keys) == 5 and len(set(keys)) == 1
     for (o, d), h in zip(rays, hits):
         assert h.t.shape == o.shape[:-1] and h.point.shape == o.shape
         if o.ndim == 2:  # the two image-shaped batches only: each reference is a compilation

@@ -281,3 +281,51 @@ def test_xla_flags_and_tracing_settings_are_part_of_the_key(cache_dir, monkeypat
     finally:
         jax.config.update("jax_default_matmul_precision", old)
     assert len(list(store.glob("model-*.pkl"))) == 3
+
+
+_INTERSECT_SCRIPT = """
+import sys
+import numpy as np
+import torusfit
+from torusfit._programs import StoredProgram
+
+if sys.argv[1] == "read":  # everything must come from the store
+    def refuse(self, *args, **kwargs):
+        raise AssertionError(f"compiled {self._name} again")
+    StoredProgram._compile = refuse
+T = torusfit.Torus.circular([0.1, 0.0, 0.2], [0.1, 0.2, 1.0], 1.0, 0.3)
+rng = np.random.default_rng(0)
+o = (rng.normal(size=(70_001, 3)) * 0.2 + [0, 0, 3]).astype(np.float32)
+d = (rng.normal(size=(70_001, 3)) * 0.3 + [0, 0, -1]).astype(np.float32)
+small = torusfit.intersect(T, o[:1000].reshape(20, 50, 3), d[:1000].reshape(20, 50, 3))  # pad, kernel, crop
+large = torusfit.intersect(T, o, d)  # parts from threads, joined
+cast = torusfit.raycast(T, o, d, chunk=16384)
+print(int(np.asarray(large.hit).sum()), float(np.asarray(small.t)[np.isfinite(np.asarray(small.t))].sum()),
+      bool(np.array_equal(cast["t"], np.asarray(large.t))), float(np.asarray(large.normal).sum()))
+"""
+
+
+@pytest.mark.xdist_group("fresh-processes")
+def test_a_new_process_loads_the_intersectors_kernels(tmp_path):
+    """intersect and raycast on concrete rays keep their kernels (the small-
+    batch kernel with its pad and crop, the threaded parts and their join,
+    raycast's chunk) on disk: a later process reads them all, compiles
+    none, and gets the same numbers."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if "COMPILATION_CACHE" not in k and k != "JAX_ENABLE_X64"}
+    env["TORUSFIT_PROGRAM_CACHE"] = str(tmp_path)
+    outs = []
+    for mode in ("write", "read"):
+        proc = subprocess.run([sys.executable, "-c", _INTERSECT_SCRIPT, mode], env=env, capture_output=True,
+                              text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        outs.append(proc.stdout.strip().splitlines()[-1])
+    names = sorted(p.name.rsplit("-", 1)[0] for p in tmp_path.glob("*.pkl"))
+    assert names == ["intersect", "intersect_crop", "intersect_join", "intersect_pad", "intersect_part",
+                     "raycast_chunk"], names
+    assert outs[0] == outs[1]
+    hits, _, same, _ = outs[1].split()
+    assert int(hits) > 1000 and same == "True"

@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from ._programs import stored_jit
 from ._quartic import accelerated_newton, quartic_breakpoints, taylor2_step
 from ._sharding import padded_size, ray_mesh, ray_spec
 from ._threads import cores, submit
@@ -508,7 +509,7 @@ def intersect(
         k = _parts(n, leaves)
         if k > 1:
             return _threaded_hit(shape, n, k, args)
-        return _tiled_hit(shape, n, args)
+        return _tiled_stored(args, shape=shape, n=n)
     if shared and concrete and 0 < n and shape != (_bucket(n),):
         return _bucketed_hit(shape, n, args)
     return _hit_jit(shape, *args)
@@ -540,12 +541,12 @@ def _bucketed_hit(shape, n, args):
     (A flat batch of a bucket's size runs the kernel as it is.)"""
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
     m = _bucket(n)
-    o, d = _padded_rays(shape, m, o, d)
-    return _cropped(shape, _hit_jit((m,), C, A, R, r1, r2, o, d, t_min, t_max, segment))
+    o, d = _padded_rays(o, d, shape=shape, m=m)
+    return _cropped(_hit_jit((m,), C, A, R, r1, r2, o, d, t_min, t_max, segment), shape=shape)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _padded_rays(shape, m, o, d):
+@stored_jit("intersect_pad", ("shape", "m"))
+def _padded_rays(o, d, *, shape, m):
     """Rays broadcast to ``shape``, flattened to ``(N, 3)`` (or flat
     components) and padded to ``m`` rays with copies of the last."""
     n = math.prod(shape)
@@ -556,8 +557,8 @@ def _padded_rays(shape, m, o, d):
     return tuple(tuple(map(pad, x)) if isinstance(x, tuple) else pad(x) for x in (_flat(o, shape), _flat(d, shape)))
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _cropped(shape, h: Hit) -> Hit:
+@stored_jit("intersect_crop", ("shape",))
+def _cropped(h: Hit, *, shape) -> Hit:
     """The first ``prod(shape)`` rays of a flat :class:`Hit`, in ``shape``."""
     n = math.prod(shape)
     return jax.tree.map(lambda x: x[:n].reshape(shape + x.shape[1:]), h)
@@ -581,30 +582,31 @@ def _threaded_hit(shape, n, k, args):
     so there is one compilation."""
     m = -(-n // (k * _LANES)) * _LANES
     starts = [min(i * m, n - m) for i in range(k)]
-    futures = [submit(k, lambda s: jax.block_until_ready(_tiled_part(shape, n, m, s, args)), s) for s in starts]
-    _compile_join(shape, tuple(starts), args[7].dtype)  # meanwhile, on a first call
+    futures = [submit(k, lambda s: jax.block_until_ready(_tiled_part(s, args, shape=shape, m=m)), s)
+               for s in starts]
+    _ready_join(shape, tuple(starts), args[7].dtype)  # meanwhile, on a first call
     parts = [f.result() for f in futures]
-    return _join(shape, tuple(starts), parts)
+    return _join(parts, shape=shape, starts=tuple(starts))
 
 
 @functools.cache
-def _compile_join(shape, starts, dtype):
-    """Compile :func:`_join` ahead (its jit cache then holds it)."""
+def _ready_join(shape, starts, dtype):
+    """Compile (or read) :func:`_join` ahead."""
     m = math.prod(shape) - starts[-1]
     part = [jax.ShapeDtypeStruct((m,), dtype), jax.ShapeDtypeStruct((m,), bool)]
     part += [jax.ShapeDtypeStruct((m, 3), dtype)] * 2
-    _join.lower(shape, starts, [tuple(part)] * len(starts)).compile()
+    _join.ready([tuple(part)] * len(starts), shape=shape, starts=starts)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2))
-def _tiled_part(shape, n, m, start, args):
+@stored_jit("intersect_part", ("shape", "m"))
+def _tiled_part(start, args, *, shape, m):
     """:func:`_tile_loop` on rays ``start : start + m`` of the flattened batch."""
     C, A, R, r1, r2, o, d, t_min, t_max, segment = args
     return _tile_loop(_flat(o, shape), _flat(d, shape), start, m, args)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _join(shape, starts, parts):
+@stored_jit("intersect_join", ("shape", "starts"))
+def _join(parts, *, shape, starts):
     """One :class:`Hit` of ``shape`` from the parts that start at ``starts``
     (the last part overlaps the one before: only its new rays are kept)."""
     n = math.prod(shape)
@@ -673,6 +675,10 @@ def _tiled_hit(shape, n, args):
     t, hit, point, normal = _tile_loop(o, d, 0, n, args)
     return Hit(t=t.reshape(shape), hit=hit.reshape(shape), point=point.reshape(shape + (3,)),
                normal=normal.reshape(shape + (3,)))
+
+
+# (Kept on disk where the rays are concrete; traced, it is _tiled_hit.)
+_tiled_stored = stored_jit("intersect_tiled", ("shape", "n"))(lambda args, *, shape, n: _tiled_hit(shape, n, args))
 
 
 def _flat(x, shape):
@@ -758,10 +764,23 @@ def _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
     return Hit(t=t, hit=hit, point=jnp.stack(point, -1), normal=jnp.stack(normal, -1))
 
 
+def _hit_kernel(C, A, R, r1, r2, o, d, t_min, t_max, segment, *, shape):
+    return _hit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment)
+
+
 # Called outside any jit, the kernel would run op by op: its ~1,600
 # operations dispatched one at a time, each compiled for its shape (65,536
 # rays: 2.8-3.6 s for the first call, then 89-109 ms a call, against 7 ms jitted).
-_hit_jit = jax.jit(_hit, static_argnums=0)
+# On concrete rays the compiled kernels are kept on disk (torusfit._programs):
+# a later process loads one in about 0.3 s instead of compiling it (1.6-2 s).
+_hit_stored = stored_jit("intersect", ("shape",))(_hit_kernel)
+
+
+def _hit_jit(shape, C, A, R, r1, r2, o, d, t_min, t_max, segment) -> Hit:
+    """:func:`_hit`, jitted (and kept on disk where the rays are concrete)."""
+    return _hit_stored(C, A, R, r1, r2, o, d, t_min, t_max, segment, shape=shape)
+
+
 # (The same for first_crossing: inside a traced fit it is inlined as before.)
 _first_t_jit = jax.jit(_first_t, static_argnums=(0, 11))
 

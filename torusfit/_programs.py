@@ -209,6 +209,7 @@ class StoredProgram:
         self._defaults = {k: params[k].default for k in self._static
                           if k in params and params[k].default is not inspect.Parameter.empty}
         self._loaded: dict[str, _Program] = {}
+        self._keys: dict[tuple, tuple[str, list]] = {}
         self._failed: set[str] = set()
         # Threads that call a key first at once (fit_many's) get one program,
         # read or compiled by one of them while the others wait.
@@ -231,23 +232,7 @@ class StoredProgram:
             return self._jit(*args, **kwargs, **static)
         key_flags = tuple(_is_key(x) for x in leaves)
         impls = tuple(str(jax.random.key_impl(x)) if k else None for x, k in zip(leaves, key_flags))
-        specs = [_spec(x) for x in leaves]
-        ident = json.dumps([
-            self._name,
-            sorted((k, repr(v)) for k, v in static.items()),
-            str(tree),
-            [(s.shape, str(s.dtype), bool(s.weak_type)) for s in specs],
-            impls,
-            jax.default_backend(),
-            [(d.device_kind, d.client.platform_version) for d in jax.local_devices()[:1]],
-            _host(),
-            # Settings that change what is traced or how XLA compiles it.
-            [str(getattr(jax.config, name, None)) for name in _CONFIGS],
-            os.environ.get("XLA_FLAGS", ""),
-            sorted((self._options or {}).items()),
-            _versions(),
-        ])
-        key = hashlib.sha256(ident.encode()).hexdigest()[:32]
+        key, specs = self._key(tree, leaves, key_flags, impls, static)
         if key in self._failed:
             return self._jit(*args, **kwargs, **static)
         program = self._loaded.get(key) or self._program(directory, key, tree, key_flags, impls, specs, static)
@@ -261,6 +246,60 @@ class StoredProgram:
             self._loaded.pop(key, None)
             return self._jit(*args, **kwargs, **static)
         return jax.tree.unflatten(program.out_tree, out)
+
+    def ready(self, *args, **kwargs) -> None:
+        """Read or compile (and store) the program for arguments of these
+        shapes and dtypes (arrays or ``jax.ShapeDtypeStruct``s, no keys)
+        without running it, as ``jit(...).lower(...).compile()`` does for a
+        jitted function: a thread can prepare a program that another
+        computation will need."""
+        static = dict(self._defaults)
+        static.update((k, kwargs.pop(k)) for k in list(kwargs) if k in self._static)
+        directory = store_dir()
+        if directory is None or jax.device_count() != 1:
+            self._jit.lower(*args, **kwargs, **static).compile()
+            return
+        leaves, tree = jax.tree.flatten((args, kwargs))
+        flags, impls = (False,) * len(leaves), (None,) * len(leaves)
+        key, specs = self._key(tree, leaves, flags, impls, static)
+        if key not in self._loaded and key not in self._failed:
+            self._program(directory, key, tree, flags, impls, specs, static)
+
+    def _key(self, tree, leaves, key_flags, impls, static) -> tuple[str, list]:
+        """The program's key in the store (see the module docstring) and its
+        arguments' specs. The key is kept per call signature, so repeated
+        calls (small batches of rays) do not hash it again."""
+        config = tuple(getattr(jax.config, name, None) for name in _CONFIGS)
+        flags = os.environ.get("XLA_FLAGS", "")
+        signature = (tree, tuple(sorted((k, repr(v)) for k, v in static.items())), impls, config, flags,
+                     tuple((type(x), getattr(x, "shape", None), getattr(x, "dtype", None),
+                            getattr(x, "weak_type", None)) for x in leaves))
+        try:
+            return self._keys[signature]
+        except KeyError:
+            pass
+        except TypeError:  # an unhashable part: key this call alone
+            signature = None
+        specs = [x if isinstance(x, jax.ShapeDtypeStruct) else _spec(x) for x in leaves]
+        ident = json.dumps([
+            self._name,
+            sorted((k, repr(v)) for k, v in static.items()),
+            str(tree),
+            [(s.shape, str(s.dtype), bool(s.weak_type)) for s in specs],
+            impls,
+            jax.default_backend(),
+            [(d.device_kind, d.client.platform_version) for d in jax.local_devices()[:1]],
+            _host(),
+            # Settings that change what is traced or how XLA compiles it.
+            [str(c) for c in config],
+            flags,
+            sorted((self._options or {}).items()),
+            _versions(),
+        ])
+        found = hashlib.sha256(ident.encode()).hexdigest()[:32], specs
+        if signature is not None:
+            self._keys[signature] = found
+        return found
 
     def _program(self, directory, key, tree, key_flags, impls, specs, static) -> _Program | None:
         """The key's program, read from the store or else compiled (and

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._intersect import intersect
+from ._programs import stored_jit
 from ._sharding import ray_mesh, ray_spec
 from ._threads import cores, submit
 from ._torus import Torus
@@ -25,8 +26,8 @@ def _chunk_body(torus: Torus, o, d):
 @functools.cache
 def _chunk_fn(mesh):
     """The jitted chunk kernel; over a mesh, each device runs it on its slice."""
-    if mesh is None:
-        return jax.jit(_chunk_body)
+    if mesh is None:  # kept on disk: a later process loads it (torusfit._programs)
+        return stored_jit("raycast_chunk")(_chunk_body)
     rays, rays3 = ray_spec(1), ray_spec(2)
     return jax.jit(
         jax.shard_map(
