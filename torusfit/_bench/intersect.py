@@ -536,7 +536,8 @@ def worker_compile(spec: dict) -> dict:
     rows.append(dict(what=f"raycast first call, {2 * chunk} rays (chunk={chunk})", dtype=dname,
                      first_s=first, warm_s=warm, overhead_s=first - warm))
 
-    if spec.get("cache_dir"):
+    if spec.get("cache_dir") or spec.get("later"):
+        rows.append(_eager_row(jax, torusfit, torus, o_np, d_np, spec["eager_n"], dname))
         return dict(env=env, rows=rows, backend_init_s=backend_s,
                     process_s=time.perf_counter() - t_proc)
 
@@ -563,17 +564,20 @@ def worker_compile(spec: dict) -> dict:
     hlo = hlo_summary(compiled.as_text())
     jaxpr = jaxpr_counts(str(jax.make_jaxpr(_intersect_fn(torusfit))(torus, o2, d2)))
 
-    # Un-jitted (eager, op-by-op) intersect: what a notebook user gets first.
-    ne = spec["eager_n"]
+    rows.append(_eager_row(jax, torusfit, torus, o_np, d_np, spec["eager_n"], dname))
+    return dict(env=env, rows=rows, backend_init_s=backend_s, hlo=hlo, jaxpr=jaxpr,
+                process_s=time.perf_counter() - t_proc)
+
+
+def _eager_row(jax, torusfit, torus, o_np, d_np, ne, dname) -> dict:
+    """Un-jitted intersect on concrete arrays: what a notebook user gets first."""
     oe, de = jax.device_put(o_np[:ne]), jax.device_put(d_np[:ne])
     t0 = time.perf_counter()
     jax.block_until_ready(torusfit.intersect(torus, oe, de))
     first = time.perf_counter() - t0
     warm = best_of(lambda: jax.block_until_ready(torusfit.intersect(torus, oe, de)), 2)
-    rows.append(dict(what=f"intersect un-jitted (eager), {ne} rays", dtype=dname, first_s=first,
-                     warm_s=warm, overhead_s=first - warm))
-    return dict(env=env, rows=rows, backend_init_s=backend_s, hlo=hlo, jaxpr=jaxpr,
-                process_s=time.perf_counter() - t_proc)
+    return dict(what=f"intersect un-jitted (eager), {ne} rays", dtype=dname, first_s=first,
+                warm_s=warm, overhead_s=first - warm)
 
 
 def worker_shard(spec: dict) -> dict:
@@ -870,7 +874,8 @@ def main(argv=None) -> int:
                          "(default: one per core; 0 or 1: skip)")
     ap.add_argument("--no-embree", action="store_true")
     ap.add_argument("--no-cache-check", action="store_true",
-                    help="skip the first calls with a warm persistent compilation cache")
+                    help="skip the first calls in later processes (torusfit's program store; "
+                         "JAX's persistent compilation cache)")
     ap.add_argument("--no-float64", action="store_true")
     ap.add_argument("--_worker", help=argparse.SUPPRESS)
     ap.add_argument("--_spec", help=argparse.SUPPRESS)
@@ -907,18 +912,32 @@ def main(argv=None) -> int:
         spec = dict(rays=rays, repeats=repeats, chunk=args.chunk, chunk_sweep=args.chunk_sweep,
                     jac_rays=args.jac_rays, save_dir=save_dir, save_n=save_n, tiles=args.tiles)
         status("compile (fresh processes)")
-        comp = {"float32": run_worker("compile", dict(x64=False, n=min(rays), chunk=args.chunk,
-                                                      eager_n=1 << 16))}
-        if not args.no_float64:
-            comp["float64"] = run_worker("compile", dict(x64=True, n=min(rays), chunk=args.chunk,
-                                                         eager_n=1 << 16))
+        dtypes = (("float32", False),) + ((("float64", True),) if not args.no_float64 else ())
+        comp = {}
+        for dt, x64 in dtypes:
+            # An empty program store: the user's (~/.cache/torusfit/programs)
+            # may hold the kernels from an earlier run, and a first call would
+            # then read them instead of compiling.
+            store = tempfile.mkdtemp(prefix="torusfit-bench-store-")
+            try:
+                comp[dt] = run_worker("compile", dict(x64=x64, n=min(rays), chunk=args.chunk,
+                                                      eager_n=1 << 16),
+                                      env_extra={"TORUSFIT_PROGRAM_CACHE": store})
+                if not args.no_cache_check:
+                    # A later process: torusfit's store holds the kernels of
+                    # intersect (concrete rays) and raycast; JAX's cache is off.
+                    comp[dt]["later"] = run_worker(
+                        "compile", dict(x64=x64, n=min(rays), chunk=args.chunk, eager_n=1 << 16,
+                                        later=True), env_extra={"TORUSFIT_PROGRAM_CACHE": store})
+            finally:
+                shutil.rmtree(store, ignore_errors=True)
         if not args.no_cache_check:
             status("first calls with a persistent compilation cache (fill, then reuse)")
             cache_dir = tempfile.mkdtemp(prefix="torusfit-bench-jaxcache-")
             try:
-                for dt, x64 in (("float32", False),) + ((("float64", True),)
-                                                        if not args.no_float64 else ()):
-                    cspec = dict(x64=x64, n=min(rays), chunk=args.chunk, cache_dir=cache_dir)
+                for dt, x64 in dtypes:
+                    cspec = dict(x64=x64, n=min(rays), chunk=args.chunk, cache_dir=cache_dir,
+                                 eager_n=1 << 16)
                     run_worker("compile", cspec)  # fills the cache
                     comp[dt]["cached"] = run_worker("compile", cspec)
             finally:
@@ -1063,10 +1082,11 @@ def main(argv=None) -> int:
             else:
                 crow.append([r["what"], dt, f"{r['first_s']:.2f}", f"warm {r['warm_s']:.3f}",
                              f"first - warm {r['overhead_s']:.2f}"])
-        for r in c.get("cached", {}).get("rows", []):
-            crow.append([r["what"] + ", **warm persistent compilation cache**", dt,
-                         f"{r['first_s']:.2f}", f"warm {r['warm_s']:.3f}",
-                         f"first - warm {r['overhead_s']:.2f}"])
+        for tag, label in (("later", "**a later process** (torusfit's program store; JAX's cache off)"),
+                           ("cached", "**warm persistent compilation cache** (and torusfit's store beside it)")):
+            for r in c.get(tag, {}).get("rows", []):
+                crow.append([f"{r['what']}, {label}", dt, f"{r['first_s']:.2f}", f"warm {r['warm_s']:.3f}",
+                             f"first - warm {r['overhead_s']:.2f}"])
     print(_table(["what", "dtype", "seconds", "", ""], crow))
     for dt, c in comp.items():
         h = c["hlo"]
