@@ -1,10 +1,12 @@
 """Compiled programs kept on disk, so that a new process skips tracing and compiling.
 
 A torus fit is a few large programs (the normals, the automatic start, the
-fitting core): a new process spends ~30 s tracing and compiling them. They
-are kept on disk as XLA executables (``jax.experimental.serialize_executable``)
-and a later process with the same inputs' shapes loads them in a fraction of
-a second. Where they are kept (:func:`store_dir`):
+fitting core): a new process spends ~30 s tracing and compiling them; the
+intersector's kernel on concrete rays (``intersect``, ``raycast``) takes
+1.7-2 s. They are kept on disk as XLA executables
+(``jax.experimental.serialize_executable``) and a later process with the same
+inputs' shapes loads them in a fraction of a second. Where they are kept
+(:func:`store_dir`):
 
 - beside JAX's persistent compilation cache while that is on
   (``jax_compilation_cache_dir``, as the ``torusfit`` command sets it), in its
