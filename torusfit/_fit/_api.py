@@ -713,7 +713,7 @@ def fit(
         loss_scale: where the loss turns robust, in depth units (a positive
             number), kept as given; ``None`` estimates it from the residuals
             (MAD) and ends with the polish (a refit of the residuals within 5
-            robust sigmas at a scale of 5 of them: see the README).
+            robust sigmas at a scale of 5 of them: see docs/fitting.md).
         solver: ``"levenberg-marquardt"``, ``"dogleg"`` or ``"gauss-newton"``
             (optimistix).
         backend: ``"optimistix"`` or ``"jaxopt"`` (Levenberg-Marquardt only;
