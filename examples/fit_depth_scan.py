@@ -4,6 +4,7 @@ Run: python examples/fit_depth_scan.py [--seed N] [--model circular|elliptical]
 """
 
 import argparse
+import logging
 
 import numpy as np
 
@@ -16,6 +17,10 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     parser.add_argument("--model", default="circular", choices=["circular", "elliptical"])
     args = parser.parse_args(argv)
+    # Say when torusfit compiles its programs (the first run, or a new scan
+    # size: up to a minute; later runs read them from disk).
+    logging.basicConfig(format="%(message)s")
+    logging.getLogger("torusfit").setLevel(logging.INFO)
 
     # An 80x60 depth image of a random torus 2.5-5 m away, 1 mm Gaussian noise.
     scan = data_synth.synth("random", seed=args.seed)

@@ -124,6 +124,23 @@ def test_a_program_read_back_gives_the_jitted_results(cache_dir):
     assert len(list((cache_dir / "torusfit-programs").glob("model-*.pkl"))) == 3
 
 
+def test_compilations_are_logged_and_reads_are_not(cache_dir, caplog):
+    """A compilation says so at INFO on the "torusfit" logger (a fit's first
+    call spends tens of seconds there), with what it is compiled for and
+    how long it took; a program read back from the store is silent."""
+    import logging
+
+    caplog.set_level(logging.INFO, logger="torusfit")
+    StoredProgram(_model, "model", ("power",))(*_args(), power=2)
+    lines = [r.getMessage() for r in caplog.records if r.name == "torusfit"]
+    assert len(lines) == 2, lines
+    assert "compiling model (largest input (16,), power=2)" in lines[0] and str(cache_dir) in lines[0]
+    assert lines[1].startswith("torusfit: compiled model in ")
+    caplog.clear()
+    StoredProgram(_model, "model", ("power",))(*_args(), power=2)  # as a new process: read
+    assert not [r for r in caplog.records if r.name == "torusfit"]
+
+
 def test_traced_calls_and_broken_files_fall_back_to_jit(cache_dir):
     prog = StoredProgram(_model, "model", ("power",))
     torus, x, key = _args()

@@ -39,6 +39,8 @@ import hashlib
 import importlib.metadata
 import inspect
 import json
+import logging
+import math
 import os
 import pickle
 import platform
@@ -60,6 +62,10 @@ _CONFIGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_p
             "jax_threefry_partitionable", "jax_default_prng_impl")
 # Directories a program could not be written to (warned about once).
 _UNWRITABLE: set[Path] = set()
+# Compilations are logged at INFO (a fit's first call in a new process spends
+# most of its ~30 s there): ``logging.getLogger("torusfit").setLevel(logging.INFO)``
+# with a handler shows them.
+_log = logging.getLogger("torusfit")
 # The store is trimmed to this size (a fit's programs for one input size
 # take about 10-40 MB).
 MAX_BYTES = 2 << 30
@@ -357,6 +363,10 @@ class StoredProgram:
         # With the one device's sharding spelt out, arguments committed to it
         # (results of other programs) and uncommitted ones (fresh arrays) both fit.
         one = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        largest = max((s.shape for s in specs), key=lambda sh: (math.prod(sh), len(sh)), default=())
+        what = ", ".join([f"largest input {largest}"] + [f"{k}={v!r}" for k, v in sorted(static.items())])
+        _log.info("torusfit: compiling %s (%s), once: later processes read it from %s", self._name, what, directory)
+        began = time.perf_counter()
         try:
             jitted = jax.jit(flat_fun, in_shardings=one, compiler_options=self._options)
             compiled = jitted.lower(*specs).compile()
@@ -365,6 +375,7 @@ class StoredProgram:
             # that follows raises them to the caller.
             self._failed.add(key)
             return None
+        _log.info("torusfit: compiled %s in %.1f s", self._name, time.perf_counter() - began)
         template = jax.tree.unflatten(out_trees[0], [0] * out_trees[0].num_leaves)
         program = _Program(compiled, template)
         try:
