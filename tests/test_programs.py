@@ -256,24 +256,32 @@ print(repr(np.asarray(prog(x)).tolist()))
 """
 
 
+def _write_then_read(script: str, store) -> list[str]:
+    """The last line ``script`` prints in a new process that fills the program
+    store ``store`` (argument ``write``), then in one that reads it (``read``);
+    JAX's own cache off, x64 as for a reader."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if "COMPILATION_CACHE" not in k and k != "JAX_ENABLE_X64"}
+    env["TORUSFIT_PROGRAM_CACHE"] = str(store)
+    outs = []
+    for mode in ("write", "read"):
+        proc = subprocess.run([sys.executable, "-c", script, mode], env=env, capture_output=True,
+                              text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        outs.append(proc.stdout.strip().splitlines()[-1])
+    return outs
+
+
 @pytest.mark.xdist_group("fresh-processes")
 def test_a_new_process_loads_programs_with_lapack_calls(tmp_path):
     """torusfit's own store (JAX's cache off): a new process loads the
     compiled program, LAPACK calls (QR, SVD, eigh, Cholesky) included,
     whose kernels jaxlib binds only when it lowers one (unbound, the loaded
     program crashed the process), and gets the same numbers."""
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if "COMPILATION_CACHE" not in k and k != "JAX_ENABLE_X64"}
-    env["TORUSFIT_PROGRAM_CACHE"] = str(tmp_path)
-    outs = []
-    for mode in ("write", "read"):
-        proc = subprocess.run([sys.executable, "-c", _LINALG_SCRIPT, mode], env=env, capture_output=True,
-                              text=True, timeout=300)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        outs.append(proc.stdout.strip().splitlines()[-1])
+    outs = _write_then_read(_LINALG_SCRIPT, tmp_path)
     assert len(list(tmp_path.glob("linalg-*.pkl"))) == 1
     assert outs[0] == outs[1]
     x = np.arange(9.0).reshape(3, 3) + np.eye(3)
@@ -328,18 +336,7 @@ def test_a_new_process_loads_the_intersectors_kernels(tmp_path):
     batch kernel with its pad and crop, the threaded parts and their join,
     raycast's chunk) on disk: a later process reads them all, compiles
     none, and gets the same numbers."""
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if "COMPILATION_CACHE" not in k and k != "JAX_ENABLE_X64"}
-    env["TORUSFIT_PROGRAM_CACHE"] = str(tmp_path)
-    outs = []
-    for mode in ("write", "read"):
-        proc = subprocess.run([sys.executable, "-c", _INTERSECT_SCRIPT, mode], env=env, capture_output=True,
-                              text=True, timeout=300)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        outs.append(proc.stdout.strip().splitlines()[-1])
+    outs = _write_then_read(_INTERSECT_SCRIPT, tmp_path)
     names = sorted(p.name.rsplit("-", 1)[0] for p in tmp_path.glob("*.pkl"))
     assert names == ["intersect", "intersect_crop", "intersect_join", "intersect_pad", "intersect_part",
                      "raycast_chunk"], names
