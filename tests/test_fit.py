@@ -72,6 +72,42 @@ def test_fit_recovers_a_random_scan_without_a_start(seed, model, speckles):
 
 
 @SHARED_F32
+def test_the_core_made_while_the_start_is_found_is_the_one_the_fit_calls(monkeypatch):
+    # fit() makes the fitting core's program in a thread of its own while
+    # it finds the start (the two compilations overlap in a new process):
+    # that program must be the one the fit then calls, not a near miss
+    # compiled in vain beside it.
+    from torusfit._fit import _api
+
+    core = _api.fit_core
+    keys, preparing = {"made": [], "called": []}, []
+    key_of, prepare = core._key, _api._prepare_core
+
+    def spy(*a, **k):
+        found = key_of(*a, **k)
+        keys["made" if preparing else "called"].append(found[0])
+        return found
+
+    def prepare_spied(*a, **k):
+        preparing.append(True)
+        try:
+            thread = prepare(*a, **k)
+        finally:
+            preparing.clear()
+        if thread is not None:
+            thread.join()
+        return thread
+
+    monkeypatch.setattr(core, "_key", spy)
+    monkeypatch.setattr(_api, "_prepare_core", prepare_spied)
+    scan = data_synth.synth("random", seed=0)
+    o, d = scan.rays()
+    res = torusfit.fit(o.astype(jnp.float32), d.astype(jnp.float32), np.asarray(scan.depth, np.float32))
+    assert bool(res.converged), res.message
+    assert len(keys["made"]) == 1 and keys["made"][0] in keys["called"], keys
+
+
+@SHARED_F32
 def test_not_a_torus_is_not_a_confident_fit():
     # A plane in front of the camera: the fit must not claim success.
     cam = torusfit.Camera.look_at([0.0, 0.0, 2.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0], width=80,

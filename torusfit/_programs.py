@@ -255,23 +255,45 @@ class StoredProgram:
             return self._jit(*args, **kwargs, **static)
         return jax.tree.unflatten(program.out_tree, out)
 
-    def ready(self, *args, **kwargs) -> None:
+    def ready(self, *args, background: bool = False, **kwargs) -> threading.Thread | None:
         """Read or compile (and store) the program for arguments of these
-        shapes and dtypes (arrays or ``jax.ShapeDtypeStruct``s, no keys)
+        shapes and dtypes (arrays, ``jax.ShapeDtypeStruct``s or keys)
         without running it, as ``jit(...).lower(...).compile()`` does for a
-        jitted function: a thread can prepare a program that another
-        computation will need."""
+        jitted function, so that a later call finds it made.
+
+        With ``background`` it is made in a thread of its own (returned; the
+        caller goes on, and a call that needs the program meanwhile waits
+        for it), and only where the store is on (the program is then shared
+        with the call; without the store nothing is done). Nothing is done
+        where the program is made already."""
         static = dict(self._defaults)
         static.update((k, kwargs.pop(k)) for k in list(kwargs) if k in self._static)
         directory = store_dir()
         if directory is None or jax.device_count() != 1:
-            self._jit.lower(*args, **kwargs, **static).compile()
-            return
+            if not background:
+                self._jit.lower(*args, **kwargs, **static).compile()
+            return None
         leaves, tree = jax.tree.flatten((args, kwargs))
-        flags, impls = (False,) * len(leaves), (None,) * len(leaves)
+        flags = tuple(_is_key(x) for x in leaves)
+        impls = tuple(str(jax.random.key_impl(x)) if k else None for x, k in zip(leaves, flags))
         key, specs = self._key(tree, leaves, flags, impls, static)
-        if key not in self._loaded and key not in self._failed:
+        if key in self._loaded or key in self._failed:
+            return None
+        if not background:
             self._program(directory, key, tree, flags, impls, specs, static)
+            return None
+        x64 = bool(jax.config.jax_enable_x64)
+
+        def make():
+            with jax.enable_x64(x64):  # the caller's setting (it is per thread)
+                try:
+                    self._program(directory, key, tree, flags, impls, specs, static)
+                except Exception:  # noqa: BLE001 - the call that needs it compiles it and says why
+                    pass
+
+        thread = threading.Thread(target=make, name=f"torusfit-compile-{self._name}", daemon=True)
+        thread.start()
+        return thread
 
     def _key(self, tree, leaves, key_flags, impls, static) -> tuple[str, list]:
         """The program's key in the store (see the module docstring) and its

@@ -353,6 +353,24 @@ def _bucket(n: int) -> int:
     return 1024 if n <= 1024 else max(4096, _ray_bucket(n))
 
 
+def _prepare_core(data, valid, key, loss_scale, devices, **static):
+    """Start making :func:`fit_core`'s program for these measurements (as
+    :func:`_run_core` will call it, from any full start) in a thread of its
+    own, so that its compilation overlaps the start's: a new process with an
+    empty program store then waits for the longer of the two, not for their
+    sum (a 640x480 elbow: 27.7-28.3 s against 29.6-30.2 s; XLA's compiler
+    already keeps about 1.3 of two cores busy). Only on one device with the
+    program store on (else the call compiles it as before)."""
+    if ray_mesh(devices) is not None:
+        return None
+    m = _bucket(int(np.count_nonzero(valid)))
+    dtype = data[2].dtype
+    specs = tuple(jax.ShapeDtypeStruct((m,) + np.shape(x)[1:], np.asarray(x).dtype) for x in data)
+    torus = jax.tree.map(lambda x: jnp.asarray(x, dtype), Torus(np.zeros(3), np.array([0.0, 0.0, 1.0]), 1.0, 0.25, 0.25))
+    return fit_core.ready(specs, jax.ShapeDtypeStruct((m,), np.dtype(bool)), torus, key, loss_scale,
+                          background=True, **static)
+
+
 def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResult:
     """:func:`fit_core` on the valid measurements only, gathered and padded
     to :func:`_bucket` (padding masked out) and split over ``devices``' mesh;
@@ -795,14 +813,16 @@ def fit(
         if depth.ndim <= 2 and _undersampled(nvalid, valid):
             first_sample = (sampled, normals, nvalid)
             sample, sampled, normals, nvalid = draw(valid)
-    start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
-    start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
     fit_valid = fitted(valid)
     run = functools.partial(
         _run_core, flat, fit_valid.reshape(-1), key=k_fit, loss_scale=loss_scale, devices=devices,
         kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
+    if init is None:  # the core's program is made while the start is found (where not made yet)
+        _prepare_core(*run.args, **run.keywords)
+    start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
+    start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     result = run(start)
     image = depth if depth.ndim >= 2 else None
     if init is None and image is not None:  # an automatic start that does not explain the data: others
