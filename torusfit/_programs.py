@@ -217,7 +217,7 @@ class StoredProgram:
         self._defaults = {k: params[k].default for k in self._static
                           if k in params and params[k].default is not inspect.Parameter.empty}
         self._loaded: dict[str, _Program] = {}
-        self._keys: dict[tuple, tuple[str, list]] = {}
+        self._keys: dict[tuple, tuple[str, list, tuple, tuple]] = {}
         self._failed: set[str] = set()
         # Threads that call a key first at once (fit_many's) get one program,
         # read or compiled by one of them while the others wait.
@@ -228,19 +228,14 @@ class StoredProgram:
         return getattr(self._jit, attr)
 
     def __call__(self, *args, **kwargs):
-        static = dict(self._defaults)
-        static.update((k, kwargs.pop(k)) for k in list(kwargs) if k in self._static)
-        directory = store_dir()
-        # A compiled program's results are committed to its one device,
-        # which would clash with arrays split over several (torusfit._sharding).
-        if directory is None or jax.device_count() != 1:
+        static = self._static_of(kwargs)
+        directory = self._directory()
+        if directory is None:
             return self._jit(*args, **kwargs, **static)
         leaves, tree = jax.tree.flatten((args, kwargs))
         if not all(_usable(x) for x in leaves):
             return self._jit(*args, **kwargs, **static)
-        key_flags = tuple(_is_key(x) for x in leaves)
-        impls = tuple(str(jax.random.key_impl(x)) if k else None for x, k in zip(leaves, key_flags))
-        key, specs = self._key(tree, leaves, key_flags, impls, static)
+        key, specs, key_flags, impls = self._key(tree, leaves, static)
         if key in self._failed:
             return self._jit(*args, **kwargs, **static)
         program = self._loaded.get(key) or self._program(directory, key, tree, key_flags, impls, specs, static)
@@ -266,17 +261,14 @@ class StoredProgram:
         for it), and only where the store is on (the program is then shared
         with the call; without the store nothing is done). Nothing is done
         where the program is made already."""
-        static = dict(self._defaults)
-        static.update((k, kwargs.pop(k)) for k in list(kwargs) if k in self._static)
-        directory = store_dir()
-        if directory is None or jax.device_count() != 1:
+        static = self._static_of(kwargs)
+        directory = self._directory()
+        if directory is None:
             if not background:
                 self._jit.lower(*args, **kwargs, **static).compile()
             return None
         leaves, tree = jax.tree.flatten((args, kwargs))
-        flags = tuple(_is_key(x) for x in leaves)
-        impls = tuple(str(jax.random.key_impl(x)) if k else None for x, k in zip(leaves, flags))
-        key, specs = self._key(tree, leaves, flags, impls, static)
+        key, specs, flags, impls = self._key(tree, leaves, static)
         if key in self._loaded or key in self._failed:
             return None
         if not background:
@@ -295,13 +287,32 @@ class StoredProgram:
         thread.start()
         return thread
 
-    def _key(self, tree, leaves, key_flags, impls, static) -> tuple[str, list]:
-        """The program's key in the store (see the module docstring) and its
-        arguments' specs. The key is kept per call signature, so repeated
+    def _static_of(self, kwargs: dict) -> dict:
+        """The static options (defaults filled in), taken out of ``kwargs``."""
+        static = dict(self._defaults)
+        static.update((k, kwargs.pop(k)) for k in list(kwargs) if k in self._static)
+        return static
+
+    @staticmethod
+    def _directory() -> Path | None:
+        """The store's directory, or ``None`` where the store does not serve
+        calls: off, or several devices (a compiled program's results are
+        committed to its one device, which would clash with arrays split over
+        several, torusfit._sharding)."""
+        directory = store_dir()
+        return None if directory is None or jax.device_count() != 1 else directory
+
+    def _key(self, tree, leaves, static) -> tuple[str, list, tuple, tuple]:
+        """The program's key in the store (see the module docstring), its
+        arguments' specs, which leaves are PRNG keys and their
+        implementations. The key is kept per call signature, so repeated
         calls (small batches of rays) do not hash it again."""
+        key_flags = tuple(_is_key(x) for x in leaves)
+        impls = tuple(str(jax.random.key_impl(x)) if k else None for x, k in zip(leaves, key_flags))
         config = tuple(getattr(jax.config, name, None) for name in _CONFIGS)
         flags = os.environ.get("XLA_FLAGS", "")
-        signature = (tree, tuple(sorted((k, repr(v)) for k, v in static.items())), impls, config, flags,
+        options = sorted((k, repr(v)) for k, v in static.items())
+        signature = (tree, tuple(options), impls, config, flags,
                      tuple((type(x), getattr(x, "shape", None), getattr(x, "dtype", None),
                             getattr(x, "weak_type", None)) for x in leaves))
         try:
@@ -313,7 +324,7 @@ class StoredProgram:
         specs = [x if isinstance(x, jax.ShapeDtypeStruct) else _spec(x) for x in leaves]
         ident = json.dumps([
             self._name,
-            sorted((k, repr(v)) for k, v in static.items()),
+            options,
             str(tree),
             [(s.shape, str(s.dtype), bool(s.weak_type)) for s in specs],
             impls,
@@ -326,7 +337,7 @@ class StoredProgram:
             sorted((self._options or {}).items()),
             _versions(),
         ])
-        found = hashlib.sha256(ident.encode()).hexdigest()[:32], specs
+        found = hashlib.sha256(ident.encode()).hexdigest()[:32], specs, key_flags, impls
         if signature is not None:
             self._keys[signature] = found
         return found

@@ -364,11 +364,17 @@ def _prepare_core(data, valid, key, loss_scale, devices, **static):
     if ray_mesh(devices) is not None:
         return None
     m = _bucket(int(np.count_nonzero(valid)))
-    dtype = data[2].dtype
     specs = tuple(jax.ShapeDtypeStruct((m,) + np.shape(x)[1:], np.asarray(x).dtype) for x in data)
-    torus = jax.tree.map(lambda x: jnp.asarray(x, dtype), Torus(np.zeros(3), np.array([0.0, 0.0, 1.0]), 1.0, 0.25, 0.25))
-    return fit_core.ready(specs, jax.ShapeDtypeStruct((m,), np.dtype(bool)), torus, key, loss_scale,
-                          background=True, **static)
+    return fit_core.ready(specs, jax.ShapeDtypeStruct((m,), np.dtype(bool)), _any_start(np.dtype(data[2].dtype)),
+                          key, loss_scale, background=True, **static)
+
+
+@functools.cache
+def _any_start(dtype) -> Torus:
+    """A full torus of ``dtype`` as the fit's starts are (only its structure,
+    shapes and dtypes matter to :func:`_prepare_core`); made once, not in
+    every warm fit."""
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype), Torus(np.zeros(3), np.array([0.0, 0.0, 1.0]), 1.0, 0.25, 0.25))
 
 
 def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResult:
