@@ -8,6 +8,11 @@
   the first one's programs instead of compiling them again. The directory is
   new for each session and removed at its end; set ``JAX_COMPILATION_CACHE_DIR``
   yourself to keep one across sessions.
+- The examples run as a user runs them, with the environment the session
+  started with (the ``user_env`` fixture): torusfit's program store is then
+  the user's own (by default under ``~/.cache``), where the README's first
+  command, which runs ``examples/fit_depth_scan.py``, has left that
+  example's programs (its test then takes about 4 s rather than 25).
 """
 
 import atexit
@@ -16,8 +21,11 @@ import shutil
 import tempfile
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+_USER_ENV = dict(os.environ)
 
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="torusfit-test-jax-cache-")
@@ -27,3 +35,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 # not under the home directory.
 os.environ.setdefault("TORUSFIT_PROGRAM_CACHE",
                       os.path.join(os.environ["JAX_COMPILATION_CACHE_DIR"], "torusfit-programs"))
+
+
+@pytest.fixture
+def user_env() -> dict:
+    """The environment the test session started with (before this file set
+    its caches): what a user's own process would see."""
+    return dict(_USER_ENV)

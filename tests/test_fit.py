@@ -36,21 +36,14 @@ def _errors(result, truth):
 
 # Tests fitting 80x60 float32 scans padded to fit()'s 4096-ray program run on
 # one xdist worker, which compiles that program once (pyproject: loadgroup).
-# (The elliptical seed-4 scan pads to 1024: its tube's flat top is set aside
-# as a plane, and both its fits have at most 1024 returns.)
 SHARED_F32 = pytest.mark.xdist_group("float32-80x60")
 
 
-@SHARED_F32
-@pytest.mark.parametrize("seed, model, speckles", [(0, "circular", False), (4, "elliptical", False),
-                                                   (0, "circular", True)])
-def test_fit_recovers_a_random_scan_without_a_start(seed, model, speckles):
-    scan = data_synth.synth("random", seed=seed)  # 80x60, Gaussian noise 1 mm
-    assert not scan.truth.is_segment
-    o, d = scan.rays()
-    # float32, JAX's default (the test session has x64 on, so say it).
-    res = torusfit.fit(o.astype(jnp.float32), d.astype(jnp.float32),
-                       np.asarray(scan.depth, np.float32), model=model, remove_speckles=speckles)
+def _check_automatic_fit(res, scan, model):
+    """What every automatic fit must get right: convergence, the truth
+    within the benchmark's tolerances and the reported errors, and the
+    conventions (float32 kept, the axis facing the camera, inliers in image
+    shape, one name per parameter, the summary)."""
     assert res.torus.center.dtype == jnp.float32
     assert bool(res.converged), res.message
     err = _errors(res, scan.truth)
@@ -69,6 +62,21 @@ def test_fit_recovers_a_random_scan_without_a_start(seed, model, speckles):
     assert len(res.names) == len(res.stderr) == (8 if model == "elliptical" else 7)
     text = res.summary()
     assert "R" in text and "std. error" in text
+
+
+# (The elliptical model's automatic fit is checked on the 120x90 scans of
+# test_an_elliptical_fit_without_a_start_reaches_the_truth_started_optimum,
+# whose program another test shares.)
+@SHARED_F32
+@pytest.mark.parametrize("speckles", [False, True])
+def test_fit_recovers_a_random_scan_without_a_start(speckles):
+    scan = data_synth.synth("random", seed=0)  # 80x60, Gaussian noise 1 mm
+    assert not scan.truth.is_segment
+    o, d = scan.rays()
+    # float32, JAX's default (the test session has x64 on, so say it).
+    res = torusfit.fit(o.astype(jnp.float32), d.astype(jnp.float32),
+                       np.asarray(scan.depth, np.float32), remove_speckles=speckles)
+    _check_automatic_fit(res, scan, "circular")
 
 
 @SHARED_F32
@@ -183,6 +191,7 @@ def test_an_elliptical_fit_without_a_start_reaches_the_truth_started_optimum(see
     o, d = (np.asarray(x, np.float32) for x in case.scan.rays())
     depth = np.asarray(case.scan.depth, np.float32)
     auto = torusfit.fit(o, d, depth, model="elliptical")
+    _check_automatic_fit(auto, case.scan, "elliptical")
     started = torusfit.fit(o, d, depth, model="elliptical", init=_full(case.scan.truth))
     assert bool(auto.converged) and bool(started.converged)
     cov, _ = crb(case, True)
@@ -286,7 +295,9 @@ def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
         res = torusfit.fit_core((o, d, depth), valid, truth, key, loss="linear", coarse=ONE_LOOP)
         return res.torus.R
 
-    g = jax.grad(R_of)(t)
+    # Jitted: one program for the fit and its adjoint (eagerly, JAX compiles
+    # the linearised and transposed pieces one by one, 45 s against 37).
+    g = jax.jit(jax.grad(R_of))(t)
     assert np.all(np.isfinite(np.asarray(g)))
     rng = np.random.default_rng(2)
     for _ in range(2):

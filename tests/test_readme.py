@@ -56,8 +56,9 @@ def commands(text: str) -> list[str]:
 _ALONE = "# In a new Python process"
 
 
-def _run_blocks(blocks):
-    env = {k: v for k, v in os.environ.items() if k not in ("JAX_ENABLE_X64", "XLA_FLAGS")}
+def _run_blocks(blocks, user_env):
+    # A reader's environment (conftest's user_env: their own program store).
+    env = {k: v for k, v in user_env.items() if k not in ("JAX_ENABLE_X64", "XLA_FLAGS")}
     proc = subprocess.run(
         [sys.executable, "-c", _DRIVER], input=json.dumps(blocks), cwd=ROOT, env=env,
         capture_output=True, text=True, timeout=600,
@@ -65,17 +66,17 @@ def _run_blocks(blocks):
     assert proc.returncode == 0, f"README example failed:\n{proc.stderr[-6000:]}"
 
 
-def test_readme_python_blocks_run_in_order():
+def test_readme_python_blocks_run_in_order(user_env):
     blocks = [b for b in fenced_blocks("python") if not b[1].startswith(_ALONE)]
     assert blocks, "README.md has no ```python blocks"
-    _run_blocks(blocks)
+    _run_blocks(blocks, user_env)
 
 
-def test_readme_python_blocks_that_need_a_new_process():
+def test_readme_python_blocks_that_need_a_new_process(user_env):
     alone = [b for b in fenced_blocks("python") if b[1].startswith(_ALONE)]
     assert alone, f"README.md has no block starting with {_ALONE!r}"
     for block in alone:
-        _run_blocks([block])
+        _run_blocks([block], user_env)
 
 
 def test_ci_runs_the_readme_set_up_commands():
@@ -95,13 +96,13 @@ def test_readme_set_up_names_an_existing_example():
             assert (ROOT / script).is_file(), script
 
 
-def test_readme_command_block_runs(tmp_path):
+def test_readme_command_block_runs(tmp_path, user_env):
     """The ``torusfit`` command block runs as written, in an empty folder."""
     blocks = [code for _, code in fenced_blocks("bash") if "torusfit synth" in code]
     assert blocks, "README.md has no ```bash block of the torusfit command"
-    # The console script sits beside this interpreter; the session's shared
-    # compilation cache (conftest) is inherited through the environment.
-    env = dict(os.environ, PATH=os.pathsep.join([os.path.dirname(sys.executable), os.environ["PATH"]]))
+    # The console script sits beside this interpreter; the reader's own
+    # environment (conftest's user_env), so their program store.
+    env = dict(user_env, PATH=os.pathsep.join([os.path.dirname(sys.executable), user_env["PATH"]]))
     proc = subprocess.run(
         ["bash", "-euo", "pipefail", "-c", blocks[0]], cwd=tmp_path, env=env,
         capture_output=True, text=True, timeout=600,
