@@ -25,20 +25,30 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-_USER_ENV = dict(os.environ)
-
+# The variables this file adds, named in the environment itself: xdist's
+# workers inherit the controller's environment (where this file ran first),
+# and user_env must leave them out there too.
+_ADDED = "TORUSFIT_TESTS_ADDED_ENV"
+_added = []
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="torusfit-test-jax-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+    _added.append("JAX_COMPILATION_CACHE_DIR")
 # Where a test turns JAX's cache off, torusfit's program store goes there too,
 # not under the home directory.
-os.environ.setdefault("TORUSFIT_PROGRAM_CACHE",
-                      os.path.join(os.environ["JAX_COMPILATION_CACHE_DIR"], "torusfit-programs"))
+if "TORUSFIT_PROGRAM_CACHE" not in os.environ:
+    os.environ["TORUSFIT_PROGRAM_CACHE"] = os.path.join(os.environ["JAX_COMPILATION_CACHE_DIR"], "torusfit-programs")
+    _added.append("TORUSFIT_PROGRAM_CACHE")
+if _added:
+    os.environ[_ADDED] = ",".join(_added)
 
 
 @pytest.fixture
 def user_env() -> dict:
-    """The environment the test session started with (before this file set
-    its caches): what a user's own process would see."""
-    return dict(_USER_ENV)
+    """The environment the test session started with (without the caches
+    this file set): what a user's own process would see."""
+    env = dict(os.environ)
+    for name in env.pop(_ADDED, "").split(","):
+        env.pop(name, None)
+    return env
