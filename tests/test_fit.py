@@ -287,24 +287,32 @@ def test_jaxopt_backend_agrees_with_optimistix():
 
 
 def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
+    # Reverse mode through the solve (optimistix's implicit adjoint), for R
+    # and for its reported standard error (whose Jacobian at the solution is
+    # the solver's own, differentiated by _report_jacobian's rule). Noisy
+    # depths: on exact data the residuals, and so the error, are ~0, where
+    # sqrt's derivative is ill-conditioned.
     o, d, t, truth = _small_problem(jnp.float64)
+    t = t + 1e-3 * jnp.asarray(np.random.default_rng(1).normal(size=t.shape))
     valid = jnp.ones(t.shape, bool)
     key = jax.random.key(0)
 
-    def R_of(depth):
+    def R_and_its_error(depth):
         res = torusfit.fit_core((o, d, depth), valid, truth, key, loss="linear", coarse=ONE_LOOP)
-        return res.torus.R
+        return jnp.stack([res.torus.R, res.stderr[5]])
 
     # Jitted: one program for the fit and its adjoint (eagerly, JAX compiles
-    # the linearised and transposed pieces one by one, 45 s against 37).
-    g = jax.jit(jax.grad(R_of))(t)
+    # the linearised and transposed pieces one by one).
+    g = jax.jit(jax.jacrev(R_and_its_error))(t)
     assert np.all(np.isfinite(np.asarray(g)))
     rng = np.random.default_rng(2)
     for _ in range(2):
         v = jnp.asarray(rng.normal(size=t.shape))
         h = 1e-5
-        fd = (float(R_of(t + h * v)) - float(R_of(t - h * v))) / (2 * h)
-        np.testing.assert_allclose(float(jnp.dot(g, v)), fd, rtol=1e-5, atol=1e-9)
+        fd = (np.asarray(R_and_its_error(t + h * v)) - np.asarray(R_and_its_error(t - h * v))) / (2 * h)
+        ad = np.asarray(g @ v)
+        np.testing.assert_allclose(ad[0], fd[0], rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(ad[1], fd[1], rtol=1e-3)
 
 
 def test_fit_points_recovers_a_sampled_torus():
@@ -523,17 +531,25 @@ def test_arc_coverage_and_bearing():
 def test_dense_jacobian_has_the_residuals_derivatives():
     # The solver's residuals carry their Jacobian in u as a matrix; tangents
     # of the arguments (the data, under jax.grad of a fit) and reverse mode
-    # must still give the plain function's derivatives.
+    # must still give the plain function's derivatives, and the raw
+    # residuals and their Jacobian ride along exactly.
     from torusfit._fit._solve import _dense_jacobian
 
-    def f(u, args):
+    def raw(u, args):
         x, mask, s = args
-        return jnp.where(mask, jnp.sin(u[0] * x) + u[1] * x**2 * s, 0.0)
+        return jnp.sin(u[0] * x) + u[1] * x**2 * s
+
+    def finish(r, args):
+        x, mask, s = args
+        return jnp.where(mask, jnp.tanh(r) * s, 0.0)
+
+    def f(u, args):
+        return finish(raw(u, args), args)
 
     x = jnp.linspace(0.1, 1.0, 7)
     args = (x, x > 0.3, jnp.asarray(1.5))
     u = jnp.array([0.7, -0.2])
-    dense = lambda u, x, s: _dense_jacobian(f, u, (x, args[1], s))  # noqa: E731
+    dense = lambda u, x, s: _dense_jacobian(raw, finish, u, (x, args[1], s))[0]  # noqa: E731
     plain = lambda u, x, s: f(u, (x, args[1], s))  # noqa: E731
     tangents = (jnp.array([0.3, 1.0]), jnp.cos(x), jnp.asarray(0.5))
     for fun_t in (jax.jvp(dense, (u, x, args[2]), tangents), jax.jvp(plain, (u, x, args[2]), tangents)):
@@ -546,6 +562,12 @@ def test_dense_jacobian_has_the_residuals_derivatives():
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
     # Only u has a tangent (the solver's case).
     np.testing.assert_allclose(jax.jacfwd(dense)(u, x, args[2]), jax.jacfwd(plain)(u, x, args[2]), rtol=1e-12)
+    # The auxiliary (J, r), in and out of a linearisation (as optimistix takes it).
+    J_ref = np.stack([x * np.cos(u[0] * x), x**2 * 1.5], -1)
+    for (J, r) in (_dense_jacobian(raw, finish, u, args)[1],
+                   jax.linearize(lambda v: _dense_jacobian(raw, finish, v, args), u)[0][1]):
+        np.testing.assert_allclose(r, raw(u, args), rtol=1e-12)
+        np.testing.assert_allclose(J, J_ref, rtol=1e-12)
 
 
 def _fake_result(torus, rms, stderr, n_in=400):

@@ -12,7 +12,10 @@ Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
    scale at ``POLISH_SCALE`` of them (99.4% efficiency under Gaussian noise
    rather than the default scale's 95%).
 4. Uncertainty: the exact Jacobian of the raw residuals over the inliers at
-   the solution, in the reporting basis (see :class:`FitResult`).
+   the solution, in the reporting basis (see :class:`FitResult`): the last
+   solve's own, from its last accepted step, carried to that basis by the
+   chain rule (:func:`_report_jacobian`), not a third copy of the residuals'
+   derivatives.
 
 With more than ``coarse`` measurements every pass but the last runs on an
 evenly strided subset of ``coarse`` of them (coarse to fine), the last and
@@ -258,39 +261,58 @@ def _residual_fn(kind: str, elliptical: bool):
     return functools.partial(point_residuals, circular=not elliptical)
 
 
-def _scaled_residuals(u, args, *, resid, elliptical, loss):
-    """The residuals optimistix sees (see :func:`_solve`) at the scaled step ``u``."""
-    data, mask, delta, theta0, S, axis0, extent = args
+def _raw_residuals(u, args, *, resid, elliptical):
+    """The raw residuals of every valid measurement at the scaled step ``u``
+    (see :func:`_solve`)."""
+    data, valid, mask, delta, theta0, S, axis0, extent = args
     dtype = jax.tree.leaves(data)[-1].dtype
     torus = _params.from_theta((theta0 + S * u).astype(dtype), axis0, elliptical)
-    return (robust(resid(torus, *data, mask), loss, delta) / extent).astype(u.dtype)
+    return resid(torus, *data, valid)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _dense_jacobian(f, u, args):
-    """``f(u, args)``, whose linearisation in ``u`` is a dense ``(N, P)``
-    matrix formed once, by ``jacfwd``, beside the value.
+def _finish(r, args, *, loss):
+    """The residuals optimistix sees, from the raw ones: robust, over the
+    pass's mask, divided by the extent (elementwise in ``r``)."""
+    data, valid, mask, delta, theta0, S, axis0, extent = args
+    return jnp.where(mask, robust(r, loss, delta) / extent, 0)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _dense_jacobian(raw, finish, u, args):
+    """``(finish(r), (J, r))`` with ``r = raw(u, args)`` and ``J`` its
+    Jacobian in ``u``; the linearisation in ``u`` is the dense ``(N, P)``
+    matrix ``finish'(r) J``, formed once, by ``jacfwd``, beside the value.
 
     optimistix applies the linearisation of the residuals several times a
     step (the damped system's materialisation, the trust region's predicted
     reduction, the gradient by its transpose): with ``jax.linearize``'s
     function each of those is another pass through the intersector's
     derivative code (and another copy of it to compile); with the matrix
-    they are products with ``J``. Tangents of ``args`` (the data, under
-    ``jax.grad`` of a fit) take the ordinary forward-mode route."""
-    return f(u, args)
+    they are products with ``J``. ``(J, r)`` rides along as the solve's
+    auxiliary output, so the uncertainty at the solution reuses them rather
+    than compiling a third copy of the residuals' derivatives. Tangents of
+    ``args`` (the data, under ``jax.grad`` of a fit) take the ordinary
+    forward-mode route; ``J``'s own tangent is zero (:func:`_report_jacobian`
+    differentiates the uncertainty exactly)."""
+    J, r = jax.jacfwd(lambda v: (raw(v, args),) * 2, has_aux=True)(u)
+    return finish(r, args).astype(u.dtype), (J, r)
 
 
-def _dense_jacobian_jvp(f, primals, tangents):
+def _dense_jacobian_jvp(raw, finish, primals, tangents):
     u, args = primals
     du, dargs = tangents
-    J, r = jax.jacfwd(lambda v: (f(v, args),) * 2, has_aux=True)(u)
-    out = jnp.zeros_like(r) if isinstance(du, SymbolicZero) else J @ du
+    J, r = jax.jacfwd(lambda v: (raw(v, args),) * 2, has_aux=True)(u)
+    # (optimistix sees the residuals in u's dtype, the default float one;
+    # J and r stay in the data's.)
+    f, slope = jax.jvp(lambda q: finish(q, args), (r,), (jnp.ones_like(r),))
+    dr = jnp.zeros_like(r) if isinstance(du, SymbolicZero) else (J @ du).astype(r.dtype)
+    out = slope * dr
     zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
     if not all(map(zero, jax.tree.leaves(dargs, is_leaf=zero))):
         dargs = jax.tree.map(lambda t, x: _zero_tangent(x) if zero(t) else t, dargs, args, is_leaf=zero)
-        out = out + jax.jvp(lambda a: f(u, a), (args,), (dargs,))[1]
-    return r, out
+        dr = dr + jax.jvp(lambda a: raw(u, a), (args,), (dargs,))[1]
+        out = out + jax.jvp(lambda a: finish(raw(u, a), a), (args,), (dargs,))[1]
+    return (f.astype(u.dtype), (J, r)), (out.astype(u.dtype), (jnp.zeros_like(J), dr))
 
 
 _dense_jacobian.defjvp(_dense_jacobian_jvp, symbolic_zeros=True)
@@ -302,9 +324,12 @@ def _zero_tangent(x):
     return np.zeros(jnp.shape(x), jax.dtypes.float0)
 
 
-def _solve(theta0, axis0, data, mask, delta, extent, *, kind, elliptical, loss, solver, backend, max_steps,
+def _solve(theta0, axis0, data, valid, mask, delta, extent, *, kind, elliptical, loss, solver, backend, max_steps,
            settle_accepted=False):
-    """One robust least-squares solve; returns ``(theta, status, steps)``.
+    """One robust least-squares solve; returns ``(theta, status, steps,
+    at_solution)``, the last ``(J, r)``: the raw residuals of every valid
+    measurement at ``theta`` and their Jacobian in ``theta`` (``None`` from
+    the jaxopt backend).
 
     optimistix sees a scaled problem: the step ``u = (theta - theta0) / S``
     with ``S`` the torus size for the centre and 1 for the angles and log
@@ -323,23 +348,28 @@ def _solve(theta0, axis0, data, mask, delta, extent, *, kind, elliptical, loss, 
     S = jnp.ones_like(theta0).at[:3].set(size).astype(wide)
     theta0 = theta0.astype(wide)
 
-    scaled = functools.partial(_scaled_residuals, resid=resid, elliptical=elliptical, loss=loss)
+    raw = functools.partial(_raw_residuals, resid=resid, elliptical=elliptical)
+    finish = functools.partial(_finish, loss=loss)
 
     def fn(u, args):
-        return _dense_jacobian(scaled, u, args)
+        return _dense_jacobian(raw, finish, u, args)
 
-    args = (data, mask, delta, theta0, S, axis0, extent)
+    args = (data, valid, mask, delta, theta0, S, axis0, extent)
     u0 = jnp.zeros_like(theta0)
     if backend == "jaxopt":
         from ._jaxopt import least_squares
 
-        u, ok, steps = least_squares(fn, u0, args, max_steps=max_steps)
+        u, ok, steps = least_squares(lambda u, a: fn(u, a)[0], u0, args, max_steps=max_steps)
         status = jnp.where(ok, optx.RESULTS.successful._value, optx.RESULTS.max_steps_reached._value)
-        return (theta0 + S * u).astype(dtype), status, steps
+        return (theta0 + S * u).astype(dtype), status, steps, None
     sol = optx.least_squares(
-        fn, _solver(solver, dtype, settle_accepted), u0, args, max_steps=max_steps, throw=False
+        fn, _solver(solver, dtype, settle_accepted), u0, args, has_aux=True, max_steps=max_steps, throw=False
     )
-    return (theta0 + S * sol.value).astype(dtype), sol.result._value, sol.stats["num_steps"]
+    # The raw residuals and their Jacobian in theta at the solution (the
+    # last accepted step's evaluation).
+    J, r = sol.aux
+    J = (J / S).astype(r.dtype)
+    return (theta0 + S * sol.value).astype(dtype), sol.result._value, sol.stats["num_steps"], (J, r)
 
 
 def _canonical_sign(torus: Torus, toward) -> Torus:
@@ -351,6 +381,56 @@ def _canonical_sign(torus: Torus, toward) -> Torus:
         flip = jnp.dot(torus.axis, toward - torus.center) < 0
     axis = jnp.where(flip, -torus.axis, torus.axis)
     return Torus(torus.center, axis, torus.R, torus.r1, torus.r2)
+
+
+def _report_jacobian_of(resid, elliptical, torus, data, valid):
+    """The raw residuals at ``torus`` and their Jacobian in the reporting
+    vector (:func:`torusfit._fit._params.report_vector`), by ``jacfwd``."""
+
+    def report_resid(q):
+        r = resid(_params.from_report(q, torus.axis, elliptical), *data, valid)
+        return r, r
+
+    return jax.jacfwd(report_resid, has_aux=True)(_params.report_vector(torus, elliptical))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _report_jacobian(resid, elliptical, torus, data, valid, J, r):
+    """``(J, r)``, the last solve's residuals and their Jacobian carried to
+    the reporting vector, as the uncertainty's: the same values as
+    :func:`_report_jacobian_of` (the same residuals at the same torus, by
+    the chain rule), without compiling the residuals' derivatives a third
+    time. Differentiated (``jax.grad`` of a fit's standard errors, say), it
+    is :func:`_report_jacobian_of`'s, exactly."""
+    return J, r
+
+
+@_report_jacobian.defjvp
+def _report_jacobian_jvp(resid, elliptical, primals, tangents):
+    torus, data, valid, J, r = primals
+    d_torus, d_data = tangents[:2]
+    exact = functools.partial(_report_jacobian_of, resid, elliptical, valid=valid)
+    _, (dJ, dr) = jax.jvp(lambda t, x: exact(t, x), (torus, data), (d_torus, d_data))
+    return (J, r), (dJ, dr)
+
+
+def _theta_of_report_jacobian(torus, solved_axis, axis0, elliptical):
+    """``d theta / d q``: how the last solve's parameters (tangent angles
+    about ``axis0``, log radii) move with the reporting vector ``q`` at
+    ``torus`` (angles about its axis, which may be the solve's ``-A``: the
+    residuals do not change with the axis's sign). A P x P matrix, by
+    ``jacfwd`` of the parameter maps alone."""
+    sign = jnp.where(jnp.dot(torus.axis, solved_axis) < 0, -1, 1).astype(torus.axis.dtype)
+    e1, e2 = _params.tangent_basis(axis0)
+
+    def theta_of(q):
+        t = _params.from_report(q, torus.axis, elliptical)
+        A = sign * t.axis
+        c = jnp.dot(A, axis0)  # axis0 + a1 e1 + a2 e2 is A / c
+        radii = [jnp.log(t.R), jnp.log(t.r1)] + ([jnp.log(t.r2)] if elliptical else [])
+        return jnp.concatenate([t.center, jnp.stack([jnp.dot(A, e1) / c, jnp.dot(A, e2) / c]), jnp.stack(radii)])
+
+    return jax.jacfwd(theta_of)(_params.report_vector(torus, elliptical))
 
 
 @stored_jit("fit_core", static_argnames=("kind", "model", "loss", "solver", "backend", "max_steps", "coarse"))
@@ -426,7 +506,7 @@ def fit_core(
     # take most of the steps, the last starts near the answer); else all run
     # on all of them in one loop (traced and compiled once).
     def one_pass(i, carry, data=data, valid=valid, settle_accepted=False):
-        current, _, steps = carry
+        current, _, steps = carry[:3]
         r = resid(current, *data, valid)
         if loss == "linear":
             # Plain least squares: it keeps every measurement.
@@ -452,12 +532,15 @@ def fit_core(
             mask = jnp.where(i == 0, valid, valid & keep)
             delta = scale_of(current, r, mask, jnp.where(polish, POLISH_SCALE, _TUNING[loss]))
         extent = current.R + current.r1 + jnp.linalg.norm(current.center - first)
-        theta, status, k = solve(
-            _params.to_theta(current, elliptical), current.axis, data, mask, delta,
+        theta, status, k, at_solution = solve(
+            _params.to_theta(current, elliptical), current.axis, data, valid, mask, delta,
             jax.lax.stop_gradient(extent), settle_accepted=settle_accepted,
         )
         new = _params.from_theta(theta, current.axis, elliptical)
-        return new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32)
+        out = (new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32))
+        # The last pass's residuals and Jacobian (in theta about its axis),
+        # for the uncertainty.
+        return out if at_solution is None else (*out, at_solution, current.axis)
 
     # (A given loss_scale is kept in every pass: no polish then.)
     n_passes = 2 if loss == "linear" or loss_scale is not None else 3
@@ -473,10 +556,17 @@ def fit_core(
         # that).
         sub = jnp.arange(coarse) * (n // coarse)
         subset = functools.partial(one_pass, data=jax.tree_util.tree_map(lambda x: x[sub], data), valid=valid[sub])
-        carry = jax.lax.fori_loop(0, n_passes - 1, subset, carry)
-        torus, status, steps = one_pass(n_passes - 1, carry, settle_accepted=True)
+        carry = jax.lax.fori_loop(0, n_passes - 1, lambda i, c: subset(i, c)[:3], carry)
+        last = one_pass(n_passes - 1, carry, settle_accepted=True)
     else:
-        torus, status, steps = jax.lax.fori_loop(0, n_passes, one_pass, carry)
+        if backend != "jaxopt":
+            # Room in the loop's carry for the last pass's (J, r) and axis.
+            p = _params.n_params(elliptical)
+            rdtype = jax.tree.leaves(data)[-1].dtype
+            carry = (*carry, (jnp.zeros((n, p), rdtype), jnp.zeros((n,), rdtype)), start.axis)
+        last = jax.lax.fori_loop(0, n_passes, one_pass, carry)
+    torus, status, steps = last[:3]
+    solved = torus
     torus = _canonical_sign(torus, first if kind == "depth" else None)
 
     # 4. Inliers, noise scale, covariance in the reporting basis: the
@@ -485,11 +575,12 @@ def fit_core(
     # zeroed afterwards).
     rep0 = _params.report_vector(torus, elliptical)
 
-    def report_resid(q):
-        r = resid(_params.from_report(q, torus.axis, elliptical), *data, valid)
-        return r, r
-
-    J, r = jax.jacfwd(report_resid, has_aux=True)(rep0)
+    if backend == "jaxopt":
+        J, r = _report_jacobian_of(resid, elliptical, torus, data, valid)
+    else:
+        (J_theta, r), axis0 = last[3:]
+        J = J_theta @ _theta_of_report_jacobian(torus, solved.axis, axis0, elliptical)
+        J, r = _report_jacobian(resid, elliptical, torus, data, valid, J, r)
     inliers = valid & (jnp.abs(r) <= REJECT * robust_sigma(torus, r, valid))
     if loss == "linear":
         inliers = valid
