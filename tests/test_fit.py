@@ -287,32 +287,52 @@ def test_jaxopt_backend_agrees_with_optimistix():
 
 
 def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
-    # Reverse mode through the solve (optimistix's implicit adjoint), for R
-    # and for its reported standard error (whose Jacobian at the solution is
-    # the solver's own, differentiated by _report_jacobian's rule). Noisy
-    # depths: on exact data the residuals, and so the error, are ~0, where
-    # sqrt's derivative is ill-conditioned.
     o, d, t, truth = _small_problem(jnp.float64)
-    t = t + 1e-3 * jnp.asarray(np.random.default_rng(1).normal(size=t.shape))
     valid = jnp.ones(t.shape, bool)
     key = jax.random.key(0)
 
-    def R_and_its_error(depth):
+    def R_of(depth):
         res = torusfit.fit_core((o, d, depth), valid, truth, key, loss="linear", coarse=ONE_LOOP)
-        return jnp.stack([res.torus.R, res.stderr[5]])
+        return res.torus.R
 
     # Jitted: one program for the fit and its adjoint (eagerly, JAX compiles
-    # the linearised and transposed pieces one by one).
-    g = jax.jit(jax.jacrev(R_and_its_error))(t)
+    # the linearised and transposed pieces one by one, 45 s against 37).
+    g = jax.jit(jax.grad(R_of))(t)
     assert np.all(np.isfinite(np.asarray(g)))
     rng = np.random.default_rng(2)
     for _ in range(2):
         v = jnp.asarray(rng.normal(size=t.shape))
         h = 1e-5
-        fd = (np.asarray(R_and_its_error(t + h * v)) - np.asarray(R_and_its_error(t - h * v))) / (2 * h)
-        ad = np.asarray(g @ v)
-        np.testing.assert_allclose(ad[0], fd[0], rtol=1e-5, atol=1e-9)
-        np.testing.assert_allclose(ad[1], fd[1], rtol=1e-3)
+        fd = (float(R_of(t + h * v)) - float(R_of(t - h * v))) / (2 * h)
+        np.testing.assert_allclose(float(jnp.dot(g, v)), fd, rtol=1e-5, atol=1e-9)
+
+
+def test_the_reused_uncertainty_jacobian_differentiates_as_the_direct_one():
+    # The uncertainty's Jacobian is the last solve's, reused; differentiated
+    # (jax.grad of a standard error), _report_jacobian must give the direct
+    # jacfwd's derivatives, through the torus and the data alike. (Point
+    # residuals keep it cheap; a float64 jacrev of a depth fit's standard
+    # error of R matched central differences to 4e-5 at stop 33, which costs
+    # a minute of compiling.)
+    from torusfit._fit._residuals import point_residuals
+    from torusfit._fit._solve import _report_jacobian, _report_jacobian_of
+
+    resid = functools.partial(point_residuals, circular=True)
+    rng = np.random.default_rng(4)
+    torus = Torus(jnp.array([0.1, -0.2, 3.0]), jnp.array([0.2, 0.1, 1.0]), jnp.asarray(0.5), jnp.asarray(0.12),
+                  jnp.asarray(0.12))
+    pts = (jnp.asarray(rng.normal(size=(64, 3)) * 0.3 + np.array([0.1, -0.2, 3.0])),)
+    data = tuple(tuple(p[:, i] for i in range(3)) for p in pts)
+    valid = jnp.asarray(rng.random(64) > 0.1)
+    J, r = _report_jacobian_of(resid, False, torus, data, valid)
+    d_torus = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=jnp.shape(x))), torus)
+    d_data = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=jnp.shape(x))), data)
+    reused = jax.jvp(lambda t, x: _report_jacobian(resid, False, t, x, valid, J, r), (torus, data), (d_torus, d_data))
+    direct = jax.jvp(lambda t, x: _report_jacobian_of(resid, False, t, x, valid), (torus, data), (d_torus, d_data))
+    for a, b in zip(jax.tree.leaves(reused), jax.tree.leaves(direct)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    # And the tangents are not those of the J, r handed in (which carry none).
+    assert float(jnp.max(jnp.abs(reused[1][0]))) > 0
 
 
 def test_fit_points_recovers_a_sampled_torus():

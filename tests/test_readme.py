@@ -96,13 +96,15 @@ def test_readme_set_up_names_an_existing_example():
             assert (ROOT / script).is_file(), script
 
 
-def test_readme_command_block_runs(tmp_path, user_env):
+def test_readme_command_block_runs(tmp_path):
     """The ``torusfit`` command block runs as written, in an empty folder."""
     blocks = [code for _, code in fenced_blocks("bash") if "torusfit synth" in code]
     assert blocks, "README.md has no ```bash block of the torusfit command"
-    # The console script sits beside this interpreter; the reader's own
-    # environment (conftest's user_env), so their program store.
-    env = dict(user_env, PATH=os.pathsep.join([os.path.dirname(sys.executable), user_env["PATH"]]))
+    # The console script sits beside this interpreter; the session's shared
+    # compilation cache (conftest) is inherited through the environment (the
+    # CLI tests compile these programs too: with the user's store instead,
+    # this test took 74 s rather than 37 in CI).
+    env = dict(os.environ, PATH=os.pathsep.join([os.path.dirname(sys.executable), os.environ["PATH"]]))
     proc = subprocess.run(
         ["bash", "-euo", "pipefail", "-c", blocks[0]], cwd=tmp_path, env=env,
         capture_output=True, text=True, timeout=600,

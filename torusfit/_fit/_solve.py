@@ -410,7 +410,7 @@ def _report_jacobian_jvp(resid, elliptical, primals, tangents):
     torus, data, valid, J, r = primals
     d_torus, d_data = tangents[:2]
     exact = functools.partial(_report_jacobian_of, resid, elliptical, valid=valid)
-    _, (dJ, dr) = jax.jvp(lambda t, x: exact(t, x), (torus, data), (d_torus, d_data))
+    _, (dJ, dr) = jax.jvp(exact, (torus, data), (d_torus, d_data))
     return (J, r), (dJ, dr)
 
 
@@ -570,9 +570,9 @@ def fit_core(
     torus = _canonical_sign(torus, first if kind == "depth" else None)
 
     # 4. Inliers, noise scale, covariance in the reporting basis: the
-    # residuals and their exact Jacobian from one evaluation (each row
-    # depends on its own measurement only, so the non-inliers' rows are
-    # zeroed afterwards).
+    # residuals and their exact Jacobian from the last solve's evaluation at
+    # the solution (each row depends on its own measurement only, so the
+    # non-inliers' rows are zeroed afterwards).
     rep0 = _params.report_vector(torus, elliptical)
 
     if backend == "jaxopt":
