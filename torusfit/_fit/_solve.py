@@ -310,8 +310,11 @@ def _dense_jacobian_jvp(raw, finish, primals, tangents):
     zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
     if not all(map(zero, jax.tree.leaves(dargs, is_leaf=zero))):
         dargs = jax.tree.map(lambda t, x: _zero_tangent(x) if zero(t) else t, dargs, args, is_leaf=zero)
-        dr = dr + jax.jvp(lambda a: raw(u, a), (args,), (dargs,))[1]
-        out = out + jax.jvp(lambda a: finish(raw(u, a), a), (args,), (dargs,))[1]
+        # The chain rule: raw's tangent in the data once, then finish's own
+        # in its arguments (scale, extent) at fixed r.
+        dr_args = jax.jvp(lambda a: raw(u, a), (args,), (dargs,))[1]
+        out = out + slope * dr_args + jax.jvp(lambda a: finish(r, a), (args,), (dargs,))[1]
+        dr = dr + dr_args
     return (f.astype(u.dtype), (J, r)), (out.astype(u.dtype), (jnp.zeros_like(J), dr))
 
 
