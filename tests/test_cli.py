@@ -1,9 +1,11 @@
 """The ``torusfit`` command, run as users run it: ``python -m torusfit ...`` in a subprocess.
 
-Every subprocess shares one compilation cache (``TORUSFIT_CACHE_DIR``), so the
-fit compiles once for the module. The scans are 80 x 60 pipe elbows from
-``torusfit synth``: every fit has one shape, hence one compilation. The
-tolerances check the wiring, not the accuracy (``test_fit.py`` does that).
+Every subprocess uses the test session's compilation cache and program store
+(conftest), so the fit compiles once for the module, and the README's command
+block (tests/test_readme.py, run after this module on the same worker) loads
+those programs: the scans are the README's, 160 x 120 pipe elbows from
+``torusfit synth``, fitted with its options. The tolerances check the wiring,
+not the accuracy (``test_fit.py`` does that).
 """
 
 from __future__ import annotations
@@ -25,16 +27,21 @@ from torusfit import Torus
 from torusfit import cli
 from torusfit.io import load_fit, load_fit_record, load_scan, save_fit, save_scan
 
-# One worker runs the module, so its fixtures' subprocess fits run once and
-# share one compilation cache (pyproject's --dist loadgroup).
+from test_readme import fenced_blocks as readme_blocks
+
+# One worker runs the module (and the README's command block), so its
+# fixtures' subprocess fits run once and the later ones load their programs
+# (pyproject's --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("cli")
 
-RESOLUTION = "80x60"
 
-
-def _env(cache: Path) -> dict:
-    env = dict(os.environ, TORUSFIT_CACHE_DIR=str(cache))
-    env.pop("JAX_ENABLE_X64", None)  # the command runs in float32, as users get it
+def _env(cache: Path | None = None) -> dict:
+    """The session's environment (its caches, from conftest), or with the
+    command's cache in ``cache``; float32, as users get it."""
+    env = dict(os.environ)
+    if cache is not None:
+        env["TORUSFIT_CACHE_DIR"] = str(cache)
+    env.pop("JAX_ENABLE_X64", None)
     return env
 
 
@@ -50,16 +57,15 @@ def error_lines(stderr: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    return _env(tmp_path_factory.mktemp("jax-cache"))
+def env():
+    return _env()
 
 
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory, env):
     """Three synthetic scans (seeds 0, 1, 2), written by ``torusfit synth``."""
     out = tmp_path_factory.mktemp("scans")
-    proc = run("synth", "--preset", "pipe-elbow", "--n", 3, "--resolution", RESOLUTION,
-               "--out", out, env=env)
+    proc = run("synth", "--preset", "pipe-elbow", "--n", 3, "--out", out, env=env)
     assert proc.returncode == 0, proc.stderr
     paths = [out / f"pipe_elbow_s{seed}.npz" for seed in range(3)]
     for p in paths:
@@ -80,18 +86,15 @@ def batch(tmp_path_factory, env, scans):
     save_scan(sparse, dataclasses.replace(scan, depth=depth, label=None))
     bad = [corrupt, work / "missing.npz", sparse]
     out, meshes = work / "results.jsonl", work / "meshes"
-    cache = Path(env["TORUSFIT_CACHE_DIR"])
-    before = len(list(cache.iterdir()))
     proc = run("fit", scans[0], *bad, scans[2], "--model", "circular", "--loss", "huber",
                "--out", out, "--mesh", meshes, env=env)
-    return dict(proc=proc, out=out, meshes=meshes, bad=bad, fitted=[scans[0], scans[2]],
-                cache_entries=(before, len(list(cache.iterdir()))))
+    return dict(proc=proc, out=out, meshes=meshes, bad=bad, fitted=[scans[0], scans[2]])
 
 
 def test_synth_writes_seeded_scans(scans):
     loaded = [load_scan(p) for p in scans]
     for scan, seed in zip(loaded, range(3)):
-        assert scan.depth.shape == (60, 80)
+        assert scan.depth.shape == (120, 160)
         assert scan.seed == seed and scan.truth is not None
         assert np.isfinite(scan.depth).sum() > 100
     assert not np.allclose(np.asarray(loaded[0].truth.center), np.asarray(loaded[1].truth.center))
@@ -117,11 +120,10 @@ def test_fit_writes_one_record_per_scan_close_to_truth(batch):
         record = json.loads(line)
         assert record["file"] == str(scan_path.resolve())
         status = record["status"]
-        # Converged, or flagged as ambiguous: on these 80x60 elbow segments
-        # (500 returns) a refit from R x 1.25 can find another minimum about
-        # as good, 3-4 standard errors away (seed 0, since the continuation
-        # of missing rays pulls them in); either way the fit is close to the
-        # truth (below).
+        # Converged, or flagged as ambiguous (on a short arc of an elbow
+        # segment a refit from R x 1.25 can find another minimum about as
+        # good, a few standard errors away); either way the fit is close to
+        # the truth (below).
         assert status["converged"] or "another minimum" in status["message"], status["message"]
         assert status["converged"] is (status["message"] == "solver converged"), status["message"]
         assert isinstance(status["message"], str)
@@ -184,7 +186,9 @@ def resumed(tmp_path_factory, batch, scans, env):
     cwd = scans[0].parent
     args = [scans[0].name, Path("..") / cwd.name / scans[2].name, scans[1]]
     report = ["--report", work / "reports"] if _has_report() else []
-    proc = run("fit", *args, "--out", out, "--resume", *report, env=env, cwd=cwd)
+    # (the batch's options, as a resumed batch has: the programs are the batch's)
+    proc = run("fit", *args, "--model", "circular", "--loss", "huber", "--out", out, "--resume", *report,
+               env=env, cwd=cwd)
     return dict(proc=proc, out=out, done=done, reports=work / "reports")
 
 
@@ -198,7 +202,7 @@ def test_resume_skips_done_scans(resumed, scans):
     assert out.read_text().startswith(resumed["done"])
     new = json.loads(lines[2])
     assert new["file"] == str(scans[1].resolve())
-    # seed 1 at 80 x 60 is a hard scan: whatever the outcome, it is a record, not a warning
+    # whatever the outcome, it is a record, not a warning
     assert isinstance(new["status"]["converged"], bool)
     assert "FitWarning" not in proc.stderr and "Traceback" not in proc.stderr
 
@@ -211,10 +215,6 @@ def test_fit_report(resumed, scans):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads(resumed["out"].read_text().splitlines()[2])["report"] == str(png)
     assert [p.name for p in resumed["reports"].iterdir()] == [png.name]  # only the new scan
-
-
-def test_fit_fills_the_persistent_cache(batch):
-    assert batch["cache_entries"][1] > batch["cache_entries"][0] + 10  # the fit's programs
 
 
 # ---------------------------------------------------------------------------- raycast
@@ -231,15 +231,18 @@ def _rays(n: int, seed: int = 0):
     return o, target - o
 
 
-def test_raycast_matches_intersect(tmp_path, env):
+def test_raycast_matches_intersect_and_fills_the_commands_cache(tmp_path):
     n = 3000
     o, d = _rays(n)
     np.save(tmp_path / "rays.npy", np.stack([o, d], axis=1))  # (N, 2, 3)
     save_fit(tmp_path / "fit.json", TORUS)
     out = tmp_path / "hits.npz"
     proc = run("raycast", "--torus", tmp_path / "fit.json", "--rays", tmp_path / "rays.npy",
-               "--out", out, "--chunk", 1024, env=env)  # 3000 = 2 chunks and a padded tail
+               "--out", out, "--chunk", 1024, env=_env(tmp_path / "cache"))  # 2 chunks, a padded tail
     assert proc.returncode == 0, proc.stderr
+    # The command keeps JAX's compilation cache there (a later process loads
+    # the kernel's compiled code: the raycast chunk's and its stages').
+    assert any((tmp_path / "cache").glob("jit__chunk_body-*-cache")), list((tmp_path / "cache").iterdir())
     with np.load(out, allow_pickle=False) as z:
         got = {k: z[k] for k in z.files}
     assert sorted(got) == ["hit", "normal", "point", "t"]
@@ -354,3 +357,32 @@ def test_raycast_chunk_default_is_the_librarys():
 
     args = cli._parser().parse_args(["raycast", "--torus", "t.json", "--rays", "r.npy", "--out", "o.npz"])
     assert args.chunk == _raycast.DEFAULT_CHUNK
+
+
+# ---------------------------------------------------------------------------- the README's block
+
+
+def test_readme_command_block_runs(tmp_path):
+    """The ``torusfit`` command block runs as written, in an empty folder."""
+    blocks = [code for _, code in readme_blocks("bash") if "torusfit synth" in code]
+    assert blocks, "README.md has no ```bash block of the torusfit command"
+    # The console script sits beside this interpreter. The session's caches
+    # (conftest) are inherited through the environment: this module's fits
+    # above, of the same 160 x 120 elbows with the same options, have
+    # compiled the programs (they run on this worker first).
+    env = dict(_env(), PATH=os.pathsep.join([os.path.dirname(sys.executable), os.environ["PATH"]]))
+    proc = subprocess.run(
+        ["bash", "-euo", "pipefail", "-c", blocks[0]], cwd=tmp_path, env=env,
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, f"README command block failed:\n{proc.stderr[-6000:]}"
+    lines = (tmp_path / "results.jsonl").read_text().splitlines()
+    # Wiring, not fit quality (the tests above and tests/test_fit.py check
+    # that): a record per scan, each with its status, mesh and report.
+    records = [json.loads(x) for x in lines]
+    assert len(records) == 2 and all(isinstance(r["status"]["converged"], bool) for r in records)
+    assert all(r["file"].endswith(".npz") and "R" in r["torus"] for r in records)
+    assert len(list((tmp_path / "meshes").glob("*.ply"))) == 2
+    assert len(list((tmp_path / "reports").glob("*.png"))) == 2
+    with np.load(tmp_path / "hits.npz") as hits:
+        assert hits["t"].shape == (1000,) and hits["point"].shape == (1000, 3)

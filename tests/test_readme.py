@@ -12,7 +12,6 @@ cannot drift apart.
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 import sys
@@ -96,29 +95,5 @@ def test_readme_set_up_names_an_existing_example():
             assert (ROOT / script).is_file(), script
 
 
-def test_readme_command_block_runs(tmp_path):
-    """The ``torusfit`` command block runs as written, in an empty folder."""
-    blocks = [code for _, code in fenced_blocks("bash") if "torusfit synth" in code]
-    assert blocks, "README.md has no ```bash block of the torusfit command"
-    # The console script sits beside this interpreter; the session's shared
-    # compilation cache (conftest) is inherited through the environment (the
-    # CLI tests compile these programs too: with the user's store instead,
-    # this test took 74 s rather than 37 in CI).
-    env = dict(os.environ, PATH=os.pathsep.join([os.path.dirname(sys.executable), os.environ["PATH"]]))
-    proc = subprocess.run(
-        ["bash", "-euo", "pipefail", "-c", blocks[0]], cwd=tmp_path, env=env,
-        capture_output=True, text=True, timeout=600,
-    )
-    assert proc.returncode == 0, f"README command block failed:\n{proc.stderr[-6000:]}"
-    lines = (tmp_path / "results.jsonl").read_text().splitlines()
-    # Wiring, not fit quality (tests/test_fit.py and tests/test_cli.py check
-    # that): a record per scan, each with its status, mesh and report.
-    records = [json.loads(x) for x in lines]
-    assert len(records) == 2 and all(isinstance(r["status"]["converged"], bool) for r in records)
-    assert all(r["file"].endswith(".npz") and "R" in r["torus"] for r in records)
-    assert len(list((tmp_path / "meshes").glob("*.ply"))) == 2
-    assert len(list((tmp_path / "reports").glob("*.png"))) == 2
-    import numpy as np
-
-    with np.load(tmp_path / "hits.npz") as hits:
-        assert hits["t"].shape == (1000,) and hits["point"].shape == (1000, 3)
+# (The ``torusfit`` command block runs in tests/test_cli.py, after the CLI's
+# own fits, whose programs it loads.)
