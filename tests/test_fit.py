@@ -269,21 +269,29 @@ def _small_problem(dtype, seed=3):
 
 
 def test_jaxopt_backend_agrees_with_optimistix():
+    # The two backends solve the same problem (the same flat parameter
+    # vector, residuals, passes and robust masks) and must reach the same
+    # optimum. Point residuals keep it cheap: the backend does not depend on
+    # the residuals' kind, and with depth residuals jaxopt's solve (whose
+    # init and step each form the Jacobian) took 26 s of compiling.
     o, d, t, truth = _small_problem(jnp.float64)
     rng = np.random.default_rng(1)
-    t = t + 1e-3 * rng.normal(size=t.shape)
+    points = o + (t + 1e-3 * rng.normal(size=t.shape))[:, None] * d
     start = Torus(truth.center + 0.01, truth.axis + jnp.array([0.02, 0, 0]), truth.R * 1.03,
                   truth.r1 * 0.97, truth.r1 * 0.97)
     valid = jnp.ones(t.shape, bool)
-    fit = functools.partial(torusfit.fit_core, (o, d, t), valid, start, jax.random.key(0), loss="linear",
+    # The default (robust) loss: its passes and masks go through the backend too.
+    fit = functools.partial(torusfit.fit_core, (points,), valid, start, jax.random.key(0), kind="points",
                             coarse=ONE_LOOP)
     a = fit()
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="JAXopt is no longer maintained", category=DeprecationWarning)
         b = fit(backend="jaxopt")
     assert bool(a.converged) and bool(b.converged), (a.message, b.message)
+    np.testing.assert_array_equal(np.asarray(a.inliers), np.asarray(b.inliers))
     for x, y in zip(jax.tree.leaves(a.torus), jax.tree.leaves(b.torus)):
-        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(np.asarray(a.stderr), np.asarray(b.stderr), rtol=1e-6)
 
 
 def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
@@ -362,11 +370,11 @@ def test_covariance_covers_the_truth():
     noise = jnp.asarray(np.random.default_rng(7).normal(size=(draws,) + t.shape)) * sigma
     valid = jnp.ones(t.shape, bool)
     key = jax.random.key(0)
-    # vmap over batches of 8 draws (lax.map's batch_size): a vmapped solve
-    # runs until its slowest lane ends (131 steps against a median of 25
-    # here), so one batch of all 200 took 3.7x longer.
-    fit = jax.jit(lambda z: jax.lax.map(lambda dt: torusfit.fit_core((o, d, t + dt), valid, truth, key), z,
-                                        batch_size=8))
+    # One draw after another (lax.map): a vmapped solve runs until its
+    # slowest lane ends (128 steps against a median of 35 here), so batches
+    # of 8 took 25 s to compile and run against 19 s, all 200 at once 3.7x
+    # longer.
+    fit = jax.jit(lambda z: jax.lax.map(lambda dt: torusfit.fit_core((o, d, t + dt), valid, truth, key), z))
     res = fit(noise)
     converged = np.asarray(res.converged)
     assert converged.mean() >= 0.98, np.asarray(res.status)
@@ -833,11 +841,12 @@ def test_valid_measurements_need_a_positive_depth_and_a_finite_nonzero_ray():
     assert np.all(np.isnan(pts[~got]))
 
 
+@SHARED_F32  # (80x60 float32 scans: the programs of the tests above)
 def test_fit_many_gives_each_scans_own_fit_in_order():
     # fit_many fits the scans from one thread per core: each result must be
     # the one fit gives that scan alone, in the scans' order, and a scan that
     # cannot be fitted must be named.
-    scans = [data_synth.synth("random", seed=s) for s in (1, 2)]
+    scans = [data_synth.synth("random", seed=s) for s in (0, 3)]  # 2,798 and 1,318 returns: one program
     o = np.stack([np.asarray(sc.rays()[0], np.float32) for sc in scans])
     d = np.stack([np.asarray(sc.rays()[1], np.float32) for sc in scans])
     depth = np.stack([np.asarray(sc.depth, np.float32) for sc in scans])

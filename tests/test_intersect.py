@@ -473,7 +473,7 @@ def test_small_batches_of_other_sizes_share_one_compiled_kernel(monkeypatch):
     assert len(keys) == 5 and len(set(keys)) == 1
     for (o, d), h in zip(rays, hits):
         assert h.t.shape == o.shape[:-1] and h.point.shape == o.shape
-        if o.ndim == 2:  # the two image-shaped batches only: each reference is a compilation
+        if o.ndim != 4:  # the (2, 33, 17) batch only: each reference is a compilation
             continue
         args, shape, _ = I._prepare(T, o, d, 0.0, math.inf, "test")
         own = I._hit_jit(shape, *args)

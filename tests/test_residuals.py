@@ -102,7 +102,7 @@ def test_the_continuation_is_continuous_where_the_closest_approach_passes_the_me
                                rtol=1e-6)
 
 
-@jax.jit  # compiled once per size (16,384 rays, the 1,024-ray batches) for both cases
+@jax.jit  # compiled once per size (16,387 rays, the 1,024-ray batches) for both cases
 def _residuals_and_jacobian(theta, *rays):
     """``(J, r)``: the depth residuals of ``TORUS`` at the parameter vector
     ``theta`` along ``rays`` and their ``jacfwd`` Jacobian."""
@@ -115,18 +115,26 @@ def _residuals_and_jacobian(theta, *rays):
     return jax.jacfwd(resid, has_aux=True)(theta)
 
 
-@pytest.mark.parametrize("miss_share, extra", [(0.1, 0), (0.6, 3)])
-def test_the_continuation_on_the_missing_rays_alone_matches_all_rays(miss_share, extra):
+@jax.jit  # (op by op, the gradient took most of the test's time; one program per size, as above)
+def _depth_grad(o, d, z, v):
+    """The gradient of a smooth function of the depth residuals of ``TORUS``, in the depths."""
+    return jax.grad(lambda z: jnp.sum(jnp.sin(depth_residuals(TORUS, o, d, z, v))))(z)
+
+
+# One worker runs both cases: they share their programs (one count of rays).
+@pytest.mark.xdist_group("continuation")
+@pytest.mark.parametrize("miss_share", [0.1, 0.6])
+def test_the_continuation_on_the_missing_rays_alone_matches_all_rays(miss_share):
     """From 4 * MISS_MIN rays on, the continuation is evaluated on the missing
     rays gathered, in chunks of a quarter of the rays (one where few miss,
-    three where 60% do; ``extra`` rays make the count not a multiple of
-    four): the residuals, their Jacobian and their reverse-mode derivative
-    with respect to the depths equal those of the same rays in small
-    batches, which take the all-rays path."""
+    three where 60% do; three more rays make the count not a multiple of
+    four, so the last chunk is padded): the residuals, their Jacobian and
+    their reverse-mode derivative with respect to the depths equal those of
+    the same rays in small batches, which take the all-rays path."""
     from torusfit._fit import _params
     from torusfit._fit._residuals import MISS_MIN
 
-    n = 4 * MISS_MIN + extra
+    n = 4 * MISS_MIN + 3
     rng = np.random.default_rng(5)
     # Rays from a camera at z = 3 towards the torus; a share of them aimed
     # off the tube (misses), the rest at points of its top.
@@ -160,9 +168,5 @@ def test_the_continuation_on_the_missing_rays_alone_matches_all_rays(miss_share,
     np.testing.assert_allclose(np.asarray(res), r_parts, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(J), J_parts, rtol=1e-4, atol=1e-5)
 
-    @jax.jit  # (op by op, the gradient took most of the test's time)
-    def depth_grad(o, d, z, v):
-        return jax.grad(lambda z: jnp.sum(jnp.sin(depth_residuals(TORUS, o, d, z, v))))(z)
-
-    g_parts = in_batches(depth_grad)
-    np.testing.assert_allclose(np.asarray(depth_grad(*rays())), g_parts, rtol=1e-5, atol=1e-6)
+    g_parts = in_batches(_depth_grad)
+    np.testing.assert_allclose(np.asarray(_depth_grad(*rays())), g_parts, rtol=1e-5, atol=1e-6)

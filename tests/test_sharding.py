@@ -7,22 +7,51 @@ and report back as JSON.
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import subprocess
 import sys
 import textwrap
+import warnings
 
+import numpy as np
 import pytest
 
 # One worker runs the module, so the two-device script runs once
 # (pyproject's --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("two-devices")
 
-SCRIPT = textwrap.dedent(
+# The fit both processes run: the 80x60 scan of tests/test_fit.py (made here,
+# so that both fit the same float32 values), from a given start (the automatic
+# start does not split the rays). The one-device fit runs in the test process,
+# where it loads that module's core from the session's program store (the
+# same 4,096-ray program) instead of compiling it once more.
+def _fit_inputs():
+    import data_synth
+
+    scan = data_synth.synth("random", seed=0)  # 2,798 returns
+    o, d = scan.rays()
+    tr = scan.truth
+    start = [np.asarray(tr.center) + 0.01, np.asarray(tr.axis) + [0.02, 0, 0],
+             1.03 * float(tr.R), 0.97 * float(tr.r1), 0.97 * float(tr.r2)]
+    return {"o": o, "d": d, "depth": scan.depth, **{f"start{i}": x for i, x in enumerate(start)}}
+
+
+def _fit(inputs, **kwargs):
+    import torusfit
+
+    x = {k: np.asarray(v, np.float32) for k, v in inputs.items()}
+    start = torusfit.Torus(*(x[f"start{i}"] for i in range(5)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torusfit.FitWarning)
+        return torusfit.fit(x["o"], x["d"], x["depth"], init=start, **kwargs)
+
+
+SCRIPT = "import warnings\nimport numpy as np\n" + inspect.getsource(_fit) + textwrap.dedent(
     """
-    import json, warnings
-    import jax, jax.numpy as jnp, numpy as np
+    import json, sys
+    import jax, jax.numpy as jnp
     import data_synth, torusfit
 
     torusfit.use_cpu_devices(2)
@@ -48,7 +77,8 @@ SCRIPT = textwrap.dedent(
     out["raycast_hits"] = int(a["hit"].sum())
 
     # intersect on concrete rays is split too; jit traces the one-device kernel.
-    for name, torus in (("full", tor), ("segment", seg)):
+    # (A segment here; the full torus below, in tiles.)
+    for name, torus in (("segment", seg),):
         h = torusfit.intersect(torus, o.reshape(1, n, 3), d)
         r = jax.jit(torusfit.intersect)(torus, o, d)
         out[name] = {
@@ -75,27 +105,15 @@ SCRIPT = textwrap.dedent(
     }
     out["tiled_hits"] = int(np.asarray(hb.hit).sum())
 
-    # fit: the least-squares stages see the rays split over the mesh.
-    scan = data_synth.synth("random", seed=3, resolution=(64, 48))
-    ray_o, ray_d = scan.rays()
-    warnings.simplefilter("ignore", torusfit.FitWarning)
-    # From a given start: the automatic start does not split the rays, and
-    # compiling it twice would double this check's time.
-    tr = scan.truth
-    start = torusfit.Torus(np.asarray(tr.center) + 0.01, np.asarray(tr.axis) + [0.02, 0, 0],
-                           1.03 * float(tr.R), 0.97 * float(tr.r1), 0.97 * float(tr.r2))
-    f2 = torusfit.fit(ray_o, ray_d, scan.depth, init=start)
-    f1 = torusfit.fit(ray_o, ray_d, scan.depth, init=start, devices=one)
-    v2 = np.concatenate([np.ravel(x) for x in jax.tree.leaves(f2.torus)])
-    v1 = np.concatenate([np.ravel(x) for x in jax.tree.leaves(f1.torus)])
-    size = float(f1.torus.R + f1.torus.r1)
+    # fit: the least-squares stages see the rays split over the mesh (the
+    # one-device fit it must equal runs in the test process: see _fit).
+    with np.load(sys.argv[1]) as z:
+        f2 = _fit(dict(z))
     out["fit"] = {
-        "converged": [bool(f2.converged), bool(f1.converged)],
-        "param_diff": float(np.abs(v2 - v1).max() / size),
-        "stderr_rel": float(np.abs(np.asarray(f2.stderr) / np.asarray(f1.stderr) - 1).max()),
-        "inliers_shape": list(f2.inliers.shape),
-        "inliers_agree": float(np.mean(np.asarray(f2.inliers) == np.asarray(f1.inliers))),
-        "depth_shape": list(scan.depth.shape),
+        "converged": bool(f2.converged),
+        "torus": [np.ravel(x).tolist() for x in jax.tree.leaves(f2.torus)],
+        "stderr": np.asarray(f2.stderr).tolist(),
+        "inliers": np.asarray(f2.inliers).tolist(),
     }
     print("RESULT", json.dumps(out))
     """
@@ -103,12 +121,16 @@ SCRIPT = textwrap.dedent(
 
 
 @pytest.fixture(scope="module")
-def two_devices():
+def two_devices(tmp_path_factory):
+    inputs = _fit_inputs()
+    path = tmp_path_factory.mktemp("two-devices") / "fit_inputs.npz"
+    np.savez(path, **inputs)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=600)
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(path)], capture_output=True, text=True, env=env,
+                          timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
-    return json.loads(line[len("RESULT "):])
+    return {**json.loads(line[len("RESULT "):]), "fit_inputs": inputs}
 
 
 def test_tiled_slices_inside_shard_map_equal_one_device(two_devices):
@@ -133,9 +155,8 @@ def test_raycast_split_equals_one_device(two_devices):
     assert two_devices["raycast_hits"] > 1000  # the rays do hit: the comparison means something
 
 
-@pytest.mark.parametrize("name", ["full", "segment"])
-def test_intersect_split_equals_one_device(two_devices, name):
-    r = two_devices[name]
+def test_intersect_split_equals_one_device(two_devices):
+    r = two_devices["segment"]
     assert r["shape"] == [1, 40_001]
     assert r["t_equal"] and r["hit_equal"]
     # The two programs fuse differently: normals agree to float32 rounding.
@@ -143,13 +164,21 @@ def test_intersect_split_equals_one_device(two_devices, name):
 
 
 def test_fit_split_equals_one_device(two_devices):
+    import jax
+
+    inputs = two_devices["fit_inputs"]
+    one = _fit(inputs, devices=jax.devices()[:1])
+    assert one.torus.R.dtype == np.float32
     r = two_devices["fit"]
-    assert r["converged"] == [True, True]
+    assert r["converged"] and bool(one.converged)
     # Only the order of floating-point sums differs (float32).
-    assert r["param_diff"] <= 1e-4
-    assert r["stderr_rel"] <= 1e-2
-    assert r["inliers_shape"] == r["depth_shape"]
-    assert r["inliers_agree"] >= 0.999
+    v2 = np.concatenate(r["torus"])
+    v1 = np.concatenate([np.ravel(x) for x in jax.tree.leaves(one.torus)])
+    assert np.abs(v2 - v1).max() <= 1e-4 * float(one.torus.R + one.torus.r1), v2 - v1
+    np.testing.assert_allclose(r["stderr"], np.asarray(one.stderr), rtol=1e-2)
+    inliers = np.asarray(r["inliers"])
+    assert inliers.shape == inputs["depth"].shape
+    assert np.mean(inliers == np.asarray(one.inliers)) >= 0.999
 
 
 @pytest.mark.parametrize("n", [0, -1, 1.5])
