@@ -6,7 +6,8 @@ is for a reader (the test session enables x64 in conftest). A block that
 starts with ``# In a new Python process`` runs alone, in an interpreter of
 its own. The set-up block's
 commands must appear verbatim as commands in ``.ci/run``, so the README and CI
-cannot drift apart.
+cannot drift apart. Its ``torusfit`` command block runs in tests/test_cli.py,
+after the command's own fits of the same scans, whose programs it loads.
 """
 
 from __future__ import annotations
