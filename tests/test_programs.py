@@ -343,3 +343,55 @@ def test_a_new_process_loads_the_intersectors_kernels(tmp_path):
     assert outs[0] == outs[1]
     hits, _, same, _ = outs[1].split()
     assert int(hits) > 1000 and same == "True"
+
+
+
+# A program that takes seconds to compile (a long unrolled chain: 3,000 steps
+# trace and lower in about 1.5 s, then XLA compiles for about 4), made in the
+# background; the main thread is interrupted while XLA compiles.
+_INTERRUPTED = """
+import functools, os, signal, sys, time
+import jax, jax.numpy as jnp
+from torusfit._programs import StoredProgram
+
+def chain(x):
+    return functools.reduce(lambda a, i: jnp.sin(a) * 1.0001 + i * jnp.cos(a), range(%d), x)
+
+thread = StoredProgram(chain, "chain").ready(jax.ShapeDtypeStruct((1000,), jnp.float32), background=True)
+assert thread is not None
+time.sleep(%.1f)  # the thread is compiling
+os.kill(os.getpid(), signal.SIGINT)
+time.sleep(60)
+print("not interrupted")
+"""
+
+
+@pytest.mark.xdist_group("fresh-processes")
+def test_an_interrupt_while_a_program_compiles_in_the_background_ends_the_process_cleanly(tmp_path):
+    """A first fit compiles its core in a thread of its own while the main
+    thread finds the start. Ctrl-C then (or any error that ends the process)
+    must end it with Python's KeyboardInterrupt, after waiting for the
+    compile, which is kept: a thread returning from XLA's compiler into an
+    interpreter being torn down aborted the process (SIGABRT, "Fatal Python
+    error: PyGILState_Release"). (On a fit, by hand at stop 34: the process
+    ended 11 s after Ctrl-C, its core stored.)"""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, TORUSFIT_PROGRAM_CACHE=str(tmp_path))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)  # the store itself, not beside JAX's cache
+    proc = subprocess.run([sys.executable, "-c", _INTERRUPTED % (3000, 3.0)], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert "KeyboardInterrupt" in proc.stderr and "not interrupted" not in proc.stdout, proc.stderr[-3000:]
+    assert "Fatal Python error" not in proc.stderr, proc.stderr[-3000:]
+    assert proc.returncode in (1, 130, -2), (proc.returncode, proc.stderr[-3000:])
+    assert "waiting for chain to finish compiling" in proc.stderr
+    # The program was finished and stored whole (written to a temporary
+    # file, then renamed): it reads back.
+    import pickle
+
+    (stored,) = tmp_path.glob("chain-*.pkl")
+    with stored.open("rb") as f:
+        pickle.load(f)
+

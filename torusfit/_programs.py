@@ -34,6 +34,7 @@ to the jitted function (a broken file is replaced on the next call).
 
 from __future__ import annotations
 
+import atexit
 import functools
 import hashlib
 import importlib.metadata
@@ -44,10 +45,12 @@ import math
 import os
 import pickle
 import platform
+import sys
 import tempfile
 import threading
 import time
 import warnings
+import weakref
 from pathlib import Path
 
 import jax
@@ -200,6 +203,27 @@ def _write(path: Path, payload: bytes) -> None:
         total -= size
 
 
+# Threads making programs in the background (StoredProgram.ready). A process
+# that ends while one compiles (Ctrl-C during a first fit, an error before
+# the fit needs its core) waits for it at exit: XLA's compiler cannot be
+# stopped, and a thread returning from it into an interpreter that is being
+# torn down aborted the process ("Fatal Python error: PyGILState_Release").
+# The program is stored, so the next process loads it.
+_BACKGROUND: weakref.WeakSet[threading.Thread] = weakref.WeakSet()
+
+
+@atexit.register
+def _wait_for_background_programs() -> None:
+    """Join the threads still making programs, saying so on stderr (atexit
+    runs before the interpreter's finalisation)."""
+    for thread in list(_BACKGROUND):
+        if thread.is_alive():
+            name = thread.name.removeprefix("torusfit-compile-")
+            print(f"torusfit: waiting for {name} to finish compiling before the process ends (its program "
+                  f"is kept for the next process; interrupt again to abort)", file=sys.stderr, flush=True)
+            thread.join()
+
+
 class StoredProgram:
     """A jitted function whose compiled programs are kept on disk (see the
     module docstring). Calls, attributes (``lower``, ``trace``, ...) and
@@ -284,6 +308,7 @@ class StoredProgram:
                     pass
 
         thread = threading.Thread(target=make, name=f"torusfit-compile-{self._name}", daemon=True)
+        _BACKGROUND.add(thread)
         thread.start()
         return thread
 
