@@ -376,6 +376,7 @@ def test_an_interrupt_while_a_program_compiles_in_the_background_ends_the_proces
     error: PyGILState_Release"). (On a fit, by hand at stop 34: the process
     ended 11 s after Ctrl-C, its core stored.)"""
     import os
+    import pickle
     import subprocess
     import sys
 
@@ -389,8 +390,6 @@ def test_an_interrupt_while_a_program_compiles_in_the_background_ends_the_proces
     assert "waiting for chain to finish compiling" in proc.stderr
     # The program was finished and stored whole (written to a temporary
     # file, then renamed): it reads back.
-    import pickle
-
     (stored,) = tmp_path.glob("chain-*.pkl")
     with stored.open("rb") as f:
         pickle.load(f)

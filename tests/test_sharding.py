@@ -7,7 +7,6 @@ and report back as JSON.
 
 from __future__ import annotations
 
-import inspect
 import json
 import os
 import subprocess
@@ -48,10 +47,14 @@ def _fit(inputs, **kwargs):
         return torusfit.fit(x["o"], x["d"], x["depth"], init=start, **kwargs)
 
 
-SCRIPT = "import warnings\nimport numpy as np\n" + inspect.getsource(_fit) + textwrap.dedent(
+# (The script imports this module for _fit: it imports neither JAX nor
+# torusfit at import, so the devices are still to be set.)
+SCRIPT = textwrap.dedent(
     """
     import json, sys
-    import jax, jax.numpy as jnp
+    sys.path.insert(0, sys.argv[2])
+    from test_sharding import _fit
+    import jax, jax.numpy as jnp, numpy as np
     import data_synth, torusfit
 
     torusfit.use_cpu_devices(2)
@@ -126,8 +129,8 @@ def two_devices(tmp_path_factory):
     path = tmp_path_factory.mktemp("two-devices") / "fit_inputs.npz"
     np.savez(path, **inputs)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(path)], capture_output=True, text=True, env=env,
-                          timeout=600)
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(path), os.path.dirname(__file__)],
+                          capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
     return {**json.loads(line[len("RESULT "):]), "fit_inputs": inputs}
