@@ -3,6 +3,8 @@ a reference computed independently here: the ray's closest approach to the
 tube by dense sampling in float64 NumPy, the half chord from the sampled
 curvature there, the gap from the exact distance to a circular tube."""
 
+import functools
+
 import numpy as np
 import pytest
 import jax
@@ -170,3 +172,124 @@ def test_the_continuation_on_the_missing_rays_alone_matches_all_rays(miss_share)
 
     g_parts = in_batches(_depth_grad)
     np.testing.assert_allclose(np.asarray(_depth_grad(*rays())), g_parts, rtol=1e-5, atol=1e-6)
+
+
+def _missing_rays(n, seed, center, axis, R, r1, r2):
+    """Rays past an elliptical torus off the origin (most miss it, some graze
+    or cross it), with unnormalised directions, and depths within a few
+    percent of a tube radius before or beyond where each ray comes closest
+    to the tube (the minimum of ``q = (rho - R)^2 / r1^2 + y^2 / r2^2``
+    along it, found by dense sampling in NumPy): float64 components."""
+    rng = np.random.default_rng(seed)
+    o = rng.normal(size=(n, 3)) * 0.3 + [0.0, -3.0, 1.0]
+    d = rng.normal(size=(n, 3)) * 0.8 - o
+    d *= rng.uniform(0.5, 2.0, (n, 1))
+    axis = np.asarray(axis) / np.linalg.norm(axis)
+    t = np.linspace(0, 2, 4001) / np.linalg.norm(d, axis=1)[:, None]
+    P = o[:, None] - center + t[..., None] * d[:, None]
+    y = P @ axis
+    rho = np.linalg.norm(P - y[..., None] * axis, axis=-1)
+    q = (rho - R) ** 2 / r1**2 + y**2 / r2**2
+    t_c = t[np.arange(n), np.argmin(q, axis=1)]
+    inv_dn = 1 / np.linalg.norm(d, axis=1)
+    depth = t_c + rng.uniform(-0.05, 0.05, n) * min(r1, r2) * inv_dn
+    return tuple(o.T), tuple(d.T), depth, inv_dn
+
+
+def _q_slope_np(C, A, R, r1, r2, o, d, t, inv_dn):
+    """q' and q'' along the rays at t (A unit), and the step limit, in NumPy."""
+    v = d @ A
+    dp = d - v[:, None] * A
+    P = o - C + t[:, None] * d
+    y = P @ A
+    Pp = P - y[:, None] * A
+    rho = np.linalg.norm(Pp, axis=1)
+    drho = np.sum(Pp * dp, 1) / rho
+    d2rho = (np.sum(dp * dp, 1) - drho**2) / rho
+    w = rho - R
+    q1 = 2 * (w * drho / r1**2 + y * v / r2**2)
+    q2 = 2 * ((drho**2 + w * d2rho) / r1**2 + v**2 / r2**2)
+    return q1, q2, (R + max(r1, r2)) * inv_dn
+
+
+def _continuation_np(fields, frozen, o, d, depth, inv_dn):
+    """The continuation of the module docstring, in NumPy, with what the
+    library holds fixed under differentiation given (``frozen``: the closest
+    approach's first Newton iterates, ``q''`` there, the step limit and the
+    tube radius, from the unperturbed torus), so that its central differences
+    are the derivative the fit's Jacobian should carry."""
+    C, A, R, r1, r2 = fields
+    A = A / np.linalg.norm(A)
+    t0, q2, size, tube = frozen
+    q1 = _q_slope_np(C, A, R, r1, r2, o, d, t0, inv_dn)[0]
+    t_c = t0 + np.clip(np.where(q2 > 0, -q1 / q2, 0), -size, size)
+    P = o - C + t_c[:, None] * d
+    y = P @ A
+    a = np.linalg.norm(P - y[:, None] * A, axis=1) - R
+    q = a**2 / r1**2 + y**2 / r2**2
+    gap = np.hypot(a, y) * (1 - q**-0.5) * inv_dn
+    e = t_c - depth
+    share = np.clip(1 + e / (0.01 * tube), 0, 1)
+    soft = 0.03 * tube
+    x = 2 * (q - 1) / q2
+    chord = np.where((q2 > 0) & (x > 0), np.sqrt(np.maximum(x, 0) + soft**2) - soft, 0)
+    return e + gap + np.maximum(chord - gap, 0) * share
+
+
+def test_the_continuations_closed_form_derivatives_match_finite_differences():
+    """The missing rays' continuation differentiates in closed form
+    (``_miss_adjoints``, a ``custom_jvp``): its values and its Jacobian in
+    the torus's nine fields match the continuation written again here in
+    NumPy, by float64 central differences with the closest approach's
+    iterates and curvature held where the library holds them, and JAX's own
+    forward mode through the library's plain formula (``_miss_autodiff``);
+    the depths' and the rays' tangents, and reverse mode, match that too."""
+    from torusfit._fit._residuals import _Fields, _miss, _miss_autodiff
+
+    torus = (np.array([0.1, -0.2, 0.3]), np.array([0.2, 0.1, 1.0]), 1.0, 0.3, 0.2)
+    rays = _missing_rays(400, 11, *torus)
+    o, d = (np.stack(x, 1) for x in rays[:2])
+    depth, inv_dn = rays[2:]
+    # The held quantities, from the unperturbed torus, in NumPy: three
+    # Newton steps of the closest approach from the depth (as the library).
+    C, A = torus[0], torus[1] / np.linalg.norm(torus[1])
+    t0 = depth.copy()
+    for _ in range(3):
+        q1, q2, size = _q_slope_np(C, A, *torus[2:], o, d, t0, inv_dn)
+        t0 = t0 + np.clip(np.where(q2 > 0, -q1 / q2, 0), -size, size)
+    frozen = (t0, *_q_slope_np(C, A, *torus[2:], o, d, t0, inv_dn)[1:], min(torus[3:]) * inv_dn)
+
+    with jax.enable_x64(True):
+        jrays = jax.tree.map(jnp.asarray, rays)
+        fields = _Fields(*map(jnp.asarray, torus))
+        flat, unflatten = jax.flatten_util.ravel_pytree(fields)
+
+        @functools.partial(jax.jit, static_argnums=1)
+        def of_fields(p, fn=_miss):
+            return fn(unflatten(p), *jrays)
+
+        np.testing.assert_allclose(of_fields(flat), _continuation_np(torus, frozen, o, d, depth, inv_dn),
+                                   rtol=1e-9, atol=1e-12)
+        J = np.asarray(jax.jacfwd(of_fields)(flat))
+        np.testing.assert_allclose(J, jax.jacfwd(lambda p: of_fields(p, _miss_autodiff))(flat), rtol=1e-10, atol=1e-12)
+
+        def numpy_of(p):
+            f = (p[:3], p[3:6], *p[6:])
+            return _continuation_np(f, frozen, o, d, depth, inv_dn)
+
+        h = 1e-6
+        J_fd = np.stack([(numpy_of(np.asarray(flat) + h * e) - numpy_of(np.asarray(flat) - h * e)) / (2 * h)
+                         for e in np.eye(flat.size)], -1)
+        # (A ray whose step h crosses a kink of the blend or the clip differs: few.)
+        close = np.all(np.abs(J_fd - J) <= 1e-6 * (1 + np.abs(J)), axis=1)
+        assert close.mean() >= 0.97, close.mean()
+        # The depths and the rays at once (the rays' by forward mode through the plain formula).
+        args = [unflatten(flat), *jrays]
+        ts = [jax.tree.map(jnp.zeros_like, args[0])] + [jax.tree.map(lambda x: 0.5 * jnp.ones_like(x), a)
+                                                         for a in args[1:]]
+        jvp = jax.jit(lambda f, a, t: jax.jvp(f, a, t)[1], static_argnums=0)
+        np.testing.assert_allclose(jvp(_miss, args, ts), jvp(_miss_autodiff, args, ts), rtol=1e-10, atol=1e-12)
+        # Reverse mode (a fit's adjoint) through the same rule.
+        grad = jax.jit(lambda p, fn: jax.grad(lambda p: jnp.sum(jnp.sin(of_fields(p, fn))))(p), static_argnums=1)
+        g, g_plain = grad(flat, _miss), grad(flat, _miss_autodiff)
+        np.testing.assert_allclose(g, g_plain, rtol=1e-10, atol=1e-12)

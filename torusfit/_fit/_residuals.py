@@ -38,8 +38,11 @@ degenerate lanes give a zero residual with zero derivatives.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Bool, Float
 
 from .._distance import ellipse_signed_distance
@@ -57,6 +60,8 @@ CHORD_SOFT = 0.03
 # With at least four times this many rays the continuation is evaluated on
 # the missing rays only (see depth_residuals).
 MISS_MIN = 4096
+# Newton steps of the closest approach held fixed under differentiation.
+CLOSEST_STEPS = 3
 
 
 def _frame(torus: Torus, o, d):
@@ -125,7 +130,7 @@ def _newton_step(q1, q2, size):
     return jnp.clip(jnp.where(ok, -q1 / jnp.where(ok, q2, 1), 0), -size, size)
 
 
-def _closest_approach(torus: Torus, o, d, t0, inv_dn, n_steps: int = 3):
+def _closest_approach(torus: Torus, o, d, t0, inv_dn, n_steps: int = CLOSEST_STEPS):
     """``t`` of the minimum of ``q`` along the ray near ``t0``: Newton on
     ``q'``, steps limited to the torus size; also returns the unit axis, the
     point there relative to the centre (components) and ``q''`` (held fixed
@@ -204,7 +209,25 @@ def depth_residuals(
 
 
 def _miss_residuals(torus: Torus, o, d, t_safe, inv_dn):
-    """The continuation of missing rays (see the module docstring)."""
+    """The continuation of missing rays (see the module docstring); its
+    derivatives in the torus's fields and the depth come in closed form
+    (:func:`_miss_jvp`)."""
+    return _miss(_Fields(torus.center, torus.axis, torus.R, torus.r1, torus.r2), tuple(o), tuple(d), t_safe, inv_dn)
+
+
+class _Fields(NamedTuple):
+    """A torus's fields as :func:`_miss` takes them (a pytree of arrays)."""
+
+    center: Array
+    axis: Array
+    R: Array
+    r1: Array
+    r2: Array
+
+
+def _miss_autodiff(torus, o, d, t_safe, inv_dn):
+    """The continuation written plainly: :func:`_miss`'s primal, and its
+    derivatives in the rays (by JAX's forward mode)."""
     tube = jax.lax.stop_gradient(jnp.minimum(torus.r1, torus.r2)) * inv_dn
     t_c, A, P_c, q2 = _closest_approach(torus, o, d, t_safe, inv_dn)
     gap, q = _radial_gap(torus, A, P_c)
@@ -319,3 +342,159 @@ def mad_scale(r: Float[Array, " N"], valid: Bool[Array, " N"]):
     n = jnp.sum(valid)
     med = jnp.where(n > 0, kth_smallest(a, jnp.maximum((n - 1) // 2, 0)), 0)
     return 1.4826 * med
+
+
+@jax.custom_jvp
+def _miss(torus: _Fields, o, d, t_safe, inv_dn):
+    return _miss_autodiff(torus, o, d, t_safe, inv_dn)
+
+
+def _miss_adjoints(torus: _Fields, o, d, t_safe, inv_dn):
+    """The continuation and its derivatives in the unit axis, the centre,
+    ``R``, ``r1``, ``r2`` and the depth, each an array like ``t_safe``: the
+    chain rule of :func:`_miss_autodiff` run backwards by hand, through the
+    last (differentiated) Newton step of the closest approach and the gap,
+    half chord and blend (the earlier steps and ``q''`` held fixed, as
+    there). The fit builds its Jacobian in forward mode, one tangent per
+    parameter: with these the tangents cost a few products each, rather
+    than a pass through the whole continuation (``jacfwd`` of the
+    continuation on 8,192 rays, float32: 0.37-0.43 ms against 1.8-2.0; of
+    a scan's residuals 1.5 ms against 2.8; a 640x480 elbow's whole fit 0.95x
+    the time, 160x120 scans within the noise, where XLA fuses the tangents
+    with the intersector's)."""
+    R, r1, r2 = torus.R, torus.r1, torus.r2
+    an = jnp.sqrt(_dot(torus.axis, torus.axis))
+    A = tuple(torus.axis[..., i] / an for i in range(3))
+    Q = tuple(o[i] - torus.center[..., i] for i in range(3))
+    k1, k2 = 1 / (r1 * r1), 1 / (r2 * r2)
+
+    # The closest approach (as _closest_approach): the iterations held fixed...
+    frozen, o0, d0 = jax.lax.stop_gradient((torus, o, d))
+    A0, Q0 = _frame(frozen, o0, d0)
+    t0 = jax.lax.stop_gradient(t_safe)
+    for _ in range(CLOSEST_STEPS):
+        t0 = t0 + _newton_step(*_q_slope(frozen, A0, Q0, d0, t0, inv_dn))
+    # ... and the last step, from t0 with q'' held fixed, written out.
+    v = _dot(d, A)
+    dp = _axpy(-v, A, d)
+    P0 = _axpy(t0, d, Q)
+    y0 = _dot(P0, A)
+    Pp = _axpy(-y0, A, P0)
+    rho2 = _dot(Pp, Pp)
+    pos0 = rho2 > 0
+    inv_rho0 = jnp.where(pos0, jax.lax.rsqrt(jnp.where(pos0, rho2, 1)), 0)
+    rho0 = rho2 * inv_rho0
+    s = _dot(Pp, dp)
+    rp = s * inv_rho0  # rho' along the ray
+    w0 = rho0 - R
+    q1 = 2 * (k1 * w0 * rp + k2 * y0 * v)
+    q2 = jax.lax.stop_gradient(2 * (k1 * (rp * rp + w0 * (_dot(dp, dp) - rp * rp) * inv_rho0) + k2 * v * v))
+    size = jax.lax.stop_gradient((R + jnp.maximum(r1, r2)) * inv_dn)
+    ok = q2 > 0
+    q2s = jnp.where(ok, q2, 1)
+    raw_step = jnp.where(ok, -q1 / q2s, 0)
+    t_c = t0 + jnp.clip(raw_step, -size, size)
+    inner = ok & (jnp.abs(raw_step) < size)  # where the clip passes derivatives
+
+    # The radial gap at the closest approach (as _radial_gap).
+    Pc = _axpy(t_c, d, Q)
+    y = _dot(Pc, A)
+    Dp = _axpy(-y, A, Pc)
+    rho2c = _dot(Dp, Dp)
+    posr = rho2c > 0
+    rho = jnp.sqrt(jnp.where(posr, rho2c, 1))
+    a, b = rho - R, y
+    n2 = a * a + b * b
+    pos = n2 > 0
+    nn = jnp.sqrt(jnp.where(pos, n2, 1))
+    q = a * a * k1 + b * b * k2
+    iq = jax.lax.rsqrt(jnp.where(pos, q, 1))
+    gap = jnp.where(pos, nn * (1 - iq), -r1) * inv_dn
+
+    # The blend of the half chord and the gap (as _miss_autodiff).
+    tube = jax.lax.stop_gradient(jnp.minimum(r1, r2)) * inv_dn
+    e = t_c - t_safe
+    z = 1 + e / (CHORD_BLEND * tube)
+    share = jnp.clip(z, 0, 1)
+    soft = CHORD_SOFT * tube
+    x = 2 * (q - 1) / q2s
+    okc = ok & (x > 0)
+    root = jnp.sqrt(jnp.where(okc, x, 0) + soft * soft)
+    chord = jnp.where(okc, root - soft, 0)
+    m = jnp.maximum(chord - gap, 0)
+    res = e + gap + m * share
+
+    # Backwards: res = e + gap + m * share.
+    pm = jnp.where(chord > gap, share, 0)
+    e_bar = 1 + m * jnp.where((z > 0) & (z < 1), 1 / (CHORD_BLEND * tube), 0)
+    gap_bar = (1 - pm) * inv_dn  # (onto the unscaled gap)
+    q_bar = jnp.where(okc, pm / (q2s * root), 0)
+    nn_bar = jnp.where(pos, gap_bar * (1 - iq), 0)
+    q_bar = q_bar + jnp.where(pos, 0.5 * gap_bar * nn * iq * iq * iq, 0)
+    r1_bar = jnp.where(pos, 0, -gap_bar) - 2 * q_bar * a * a * k1 / r1
+    r2_bar = -2 * q_bar * b * b * k2 / r2
+    inv_nn = jnp.where(pos, 1 / nn, 0)
+    a_bar = 2 * q_bar * a * k1 + nn_bar * a * inv_nn
+    y_bar = 2 * q_bar * b * k2 + nn_bar * b * inv_nn  # (b = y)
+    R_bar = -a_bar
+    Dp_bar = tuple(jnp.where(posr, a_bar / rho, 0) * x_ for x_ in Dp)  # rho = |Dp|
+    y_bar = y_bar - _dot(Dp_bar, A)  # Dp = Pc - y A
+    Pc_bar = _axpy(y_bar, A, Dp_bar)  # y = Pc . A
+    A_bar = tuple(y_bar * pc - y * db for pc, db in zip(Pc, Dp_bar))
+    tc_bar = _dot(Pc_bar, d) + e_bar  # Pc = Q + t_c d, e = t_c - t_s
+    q1_bar = jnp.where(inner, -tc_bar / q2s, 0)
+    # q1 = 2 (k1 w0 rho' + k2 y0 v)
+    w0_bar = 2 * q1_bar * k1 * rp
+    rp_bar = 2 * q1_bar * k1 * w0
+    y0_bar = 2 * q1_bar * k2 * v
+    v_bar = 2 * q1_bar * k2 * y0
+    r1_bar = r1_bar - 4 * q1_bar * k1 * w0 * rp / r1
+    r2_bar = r2_bar - 4 * q1_bar * k2 * y0 * v / r2
+    R_bar = R_bar - w0_bar  # w0 = rho0 - R
+    rho0_bar = w0_bar - rp_bar * rp * inv_rho0  # rho' = s / rho0
+    s_bar = rp_bar * inv_rho0
+    Pp_bar = tuple(s_bar * dpi + rho0_bar * inv_rho0 * ppi for dpi, ppi in zip(dp, Pp))  # s = Pp . dp, rho0 = |Pp|
+    dp_bar = tuple(s_bar * ppi for ppi in Pp)
+    y0_bar = y0_bar - _dot(Pp_bar, A)  # Pp = P0 - y0 A
+    v_bar = v_bar - _dot(dp_bar, A)  # dp = d - v A
+    P0_bar = _axpy(y0_bar, A, Pp_bar)  # y0 = P0 . A
+    A_bar = tuple(
+        ab - y0 * ppb + y0_bar * p0 - v * dpb + v_bar * di
+        for ab, ppb, p0, dpb, di in zip(A_bar, Pp_bar, P0, dp_bar, d)
+    )
+    C_bar = tuple(-(pcb + p0b) for pcb, p0b in zip(Pc_bar, P0_bar))  # Pc, P0 = Q + ... d, Q = o - C
+    return res, (C_bar, A_bar, R_bar, r1_bar, r2_bar, -e_bar)
+
+
+def _miss_jvp(primals, tangents):
+    """Tangents of the torus and the depth from :func:`_miss_adjoints`; of
+    the rays (rare: a fit differentiates in its parameters and the depth) by
+    forward mode through :func:`_miss_autodiff`."""
+    torus, o, d, t_safe, inv_dn = primals
+    dT, do, dd, dt, dinv = tangents
+    res, (C_bar, A_bar, R_bar, r1_bar, r2_bar, t_bar) = _miss_adjoints(*primals)
+    out = jnp.zeros_like(res)
+    for bar, tan in ((R_bar, dT.R), (r1_bar, dT.r1), (r2_bar, dT.r2), (t_bar, dt)):
+        if not _zero(tan):
+            out = out + bar * tan
+    if not _zero(dT.center):
+        out = out + _dot(C_bar, tuple(dT.center[..., i] for i in range(3)))
+    if not _zero(dT.axis):
+        an = jnp.sqrt(_dot(torus.axis, torus.axis))
+        A = tuple(torus.axis[..., i] / an for i in range(3))
+        dAr = tuple(dT.axis[..., i] for i in range(3))
+        dA = tuple((x - _dot(A, dAr) * ai) / an for x, ai in zip(dAr, A))  # of the unit axis
+        out = out + _dot(A_bar, dA)
+    rays = (do, dd, dinv)
+    if not all(_zero(x) for x in jax.tree.leaves(rays, is_leaf=_zero)):
+        rays = jax.tree.map(lambda t, x: jnp.zeros_like(x) if _zero(t) else t, rays, (o, d, inv_dn), is_leaf=_zero)
+        fixed = lambda o, d, inv_dn: _miss_autodiff(torus, o, d, t_safe, inv_dn)  # noqa: E731
+        out = out + jax.jvp(fixed, (o, d, inv_dn), rays)[1]
+    return res, out
+
+
+def _zero(t) -> bool:
+    return isinstance(t, SymbolicZero)
+
+
+_miss.defjvp(_miss_jvp, symbolic_zeros=True)
