@@ -401,7 +401,7 @@ def test_compiled_sizes_cover_the_rays_with_little_padding():
 
     sizes = [_bucket(n) for n in range(1, 70_000, 37)]
     assert all(b >= max(n, 1024) for n, b in zip(range(1, 70_000, 37), sizes))
-    assert all(b >= 4096 for n, b in zip(range(1, 70_000, 37), sizes) if n > 1024)
+    assert all(b <= 2 * max(n, 512) for n, b in zip(range(1, 70_000, 37), sizes))
     assert sizes == sorted(sizes)  # a larger scan never gets a smaller program
     waste = [(b - n) / b for n, b in zip(range(1, 70_000, 37), sizes) if n > 8192]
     assert max(waste) <= 0.2

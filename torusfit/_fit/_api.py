@@ -343,14 +343,15 @@ _normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orien
 
 def _bucket(n: int) -> int:
     """The padded number of measurements the core is compiled for, so that
-    scans of similar sizes share one compilation: 1024 for the smallest
-    scans (a small, far torus: a solver step on them then costs a fifth of
-    one at 4096), else at least 4096, and above 8192 a multiple of a quarter
-    of the power of two below (20480 for 19200 rays), so padding wastes at
-    most a quarter of the work rather than half: the intersector's size
-    classes (:func:`torusfit._intersect._bucket`) with 4096 as the floor
-    above 1024."""
-    return 1024 if n <= 1024 else max(4096, _ray_bucket(n))
+    scans of similar sizes share one compilation: the intersector's size
+    classes (:func:`torusfit._intersect._bucket`: powers of two from 1024
+    up to 8192, above that a multiple of a quarter of the power of two
+    below, 20480 for 19200 rays), so padding wastes at most a quarter of
+    the work rather than half. A solver step costs about its padded size:
+    0.5-0.9 ms at 1024, 1.2-1.5 at 2048, 2-3 at 4096 (scans of 1,025-2,048
+    returns fitted in 0.76x the time on 2048 rays as on 4096: a third of
+    the benchmark's 160x120 scans)."""
+    return _ray_bucket(n)
 
 
 def _prepare_core(data, valid, key, loss_scale, devices, **static):
