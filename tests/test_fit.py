@@ -405,7 +405,8 @@ def test_compiled_sizes_cover_the_rays_with_little_padding():
     assert sizes == sorted(sizes)  # a larger scan never gets a smaller program
     waste = [(b - n) / b for n, b in zip(range(1, 70_000, 37), sizes) if n > 8192]
     assert max(waste) <= 0.2
-    assert len(set(sizes)) <= 16  # few distinct compilations up to 70k rays
+    # Few distinct compilations: the intersector's sixteen classes up to 65,536 rays, one above.
+    assert len(set(sizes)) <= 17
 
 
 @SHARED_F32

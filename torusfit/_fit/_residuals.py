@@ -102,9 +102,27 @@ def _half_chord(q, q2, soft):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 0) + soft * soft) - soft, 0)
 
 
-def _q_slope(torus: Torus, A, Q, d, t, inv_dn):
+class _Slope(NamedTuple):
+    """``q`` along a ray at ``t`` (see :func:`_q_slope`) and the quantities
+    it comes from (x/y/z components where vectors)."""
+
+    v: Array  # d . A
+    dp: tuple  # d - v A
+    P: tuple  # the point, relative to the centre
+    y: Array  # P . A
+    Pp: tuple  # P - y A
+    inv_rho: Array
+    drho: Array  # rho' along the ray
+    w: Array  # rho - R
+    q1: Array
+    q2: Array
+    size: Array
+
+
+def _q_parts(torus: Torus, A, Q, d, t, inv_dn) -> _Slope:
     """``(q', q'')`` of ``q = (rho - R)^2 / r1^2 + y^2 / r2^2`` along the ray
-    at ``t``, in closed form, and the step limit (the torus size in ``t``)."""
+    at ``t``, in closed form, the step limit (the torus size in ``t``) and
+    what they come from."""
     v = _dot(d, A)
     dp = _axpy(-v, A, d)
     a = _dot(dp, dp)
@@ -122,7 +140,13 @@ def _q_slope(torus: Torus, A, Q, d, t, inv_dn):
     q1 = 2 * (k1 * w * drho + k2 * y * v)
     q2 = 2 * (k1 * (drho * drho + w * d2rho) + k2 * v * v)
     size = (torus.R + jnp.maximum(torus.r1, torus.r2)) * inv_dn
-    return q1, q2, size
+    return _Slope(v, dp, P, y, Pp, inv_rho, drho, w, q1, q2, size)
+
+
+def _q_slope(torus: Torus, A, Q, d, t, inv_dn):
+    """``(q', q'', step limit)`` of :func:`_q_parts`."""
+    s = _q_parts(torus, A, Q, d, t, inv_dn)
+    return s.q1, s.q2, s.size
 
 
 def _newton_step(q1, q2, size):
@@ -374,22 +398,10 @@ def _miss_adjoints(torus: _Fields, o, d, t_safe, inv_dn):
     t0 = jax.lax.stop_gradient(t_safe)
     for _ in range(CLOSEST_STEPS):
         t0 = t0 + _newton_step(*_q_slope(frozen, A0, Q0, d0, t0, inv_dn))
-    # ... and the last step, from t0 with q'' held fixed, written out.
-    v = _dot(d, A)
-    dp = _axpy(-v, A, d)
-    P0 = _axpy(t0, d, Q)
-    y0 = _dot(P0, A)
-    Pp = _axpy(-y0, A, P0)
-    rho2 = _dot(Pp, Pp)
-    pos0 = rho2 > 0
-    inv_rho0 = jnp.where(pos0, jax.lax.rsqrt(jnp.where(pos0, rho2, 1)), 0)
-    rho0 = rho2 * inv_rho0
-    s = _dot(Pp, dp)
-    rp = s * inv_rho0  # rho' along the ray
-    w0 = rho0 - R
-    q1 = 2 * (k1 * w0 * rp + k2 * y0 * v)
-    q2 = jax.lax.stop_gradient(2 * (k1 * (rp * rp + w0 * (_dot(dp, dp) - rp * rp) * inv_rho0) + k2 * v * v))
-    size = jax.lax.stop_gradient((R + jnp.maximum(r1, r2)) * inv_dn)
+    # ... and the last step, from t0 with q'' held fixed.
+    last = _q_parts(torus, A, Q, d, t0, inv_dn)
+    v, dp, P0, y0, Pp, inv_rho0, rp, w0, q1 = last[:9]  # (rp: rho' along the ray)
+    q2, size = jax.lax.stop_gradient((last.q2, last.size))
     ok = q2 > 0
     q2s = jnp.where(ok, q2, 1)
     raw_step = jnp.where(ok, -q1 / q2s, 0)
