@@ -847,7 +847,7 @@ def test_fit_many_gives_each_scans_own_fit_in_order():
     # fit_many fits the scans from one thread per core: each result must be
     # the one fit gives that scan alone, in the scans' order, and a scan that
     # cannot be fitted must be named.
-    scans = [data_synth.synth("random", seed=s) for s in (0, 3)]  # 2,798 and 1,318 returns: one program
+    scans = [data_synth.synth("random", seed=s) for s in (0, 36)]  # 2,798 and 3,069 returns: one program
     o = np.stack([np.asarray(sc.rays()[0], np.float32) for sc in scans])
     d = np.stack([np.asarray(sc.rays()[1], np.float32) for sc in scans])
     depth = np.stack([np.asarray(sc.depth, np.float32) for sc in scans])

@@ -387,8 +387,7 @@ def _miss_adjoints(torus: _Fields, o, d, t_safe, inv_dn):
     the time, 160x120 scans within the noise, where XLA fuses the tangents
     with the intersector's)."""
     R, r1, r2 = torus.R, torus.r1, torus.r2
-    an = jnp.sqrt(_dot(torus.axis, torus.axis))
-    A = tuple(torus.axis[..., i] / an for i in range(3))
+    A = _unit_axis(torus.axis)[0]
     Q = tuple(o[i] - torus.center[..., i] for i in range(3))
     k1, k2 = 1 / (r1 * r1), 1 / (r2 * r2)
 
@@ -492,8 +491,7 @@ def _miss_jvp(primals, tangents):
     if not _zero(dT.center):
         out = out + _dot(C_bar, tuple(dT.center[..., i] for i in range(3)))
     if not _zero(dT.axis):
-        an = jnp.sqrt(_dot(torus.axis, torus.axis))
-        A = tuple(torus.axis[..., i] / an for i in range(3))
+        A, an = _unit_axis(torus.axis)
         dAr = tuple(dT.axis[..., i] for i in range(3))
         dA = tuple((x - _dot(A, dAr) * ai) / an for x, ai in zip(dAr, A))  # of the unit axis
         out = out + _dot(A_bar, dA)
@@ -507,6 +505,13 @@ def _miss_jvp(primals, tangents):
 
 def _zero(t) -> bool:
     return isinstance(t, SymbolicZero)
+
+
+def _unit_axis(axis):
+    """The unit axis's x/y/z components and the axis's length."""
+    c = tuple(axis[..., i] for i in range(3))
+    an = jnp.sqrt(_dot(c, c))
+    return tuple(x / an for x in c), an
 
 
 _miss.defjvp(_miss_jvp, symbolic_zeros=True)
