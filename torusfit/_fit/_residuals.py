@@ -64,11 +64,17 @@ MISS_MIN = 4096
 CLOSEST_STEPS = 3
 
 
+def _unit_axis(axis):
+    """The unit axis's x/y/z components and the axis's length."""
+    c = tuple(axis[..., i] for i in range(3))
+    an = jnp.sqrt(_dot(c, c))
+    return tuple(x / an for x in c), an
+
+
 def _frame(torus: Torus, o, d):
     """The unit axis and ``Q = o - C`` as x/y/z components."""
-    an = jnp.sqrt(_dot(torus.axis, torus.axis))
-    A = tuple(torus.axis[i] / an for i in range(3))
-    Q = tuple(o[i] - torus.center[i] for i in range(3))
+    A = _unit_axis(torus.axis)[0]
+    Q = tuple(o[i] - torus.center[..., i] for i in range(3))
     return A, Q
 
 
@@ -154,6 +160,17 @@ def _newton_step(q1, q2, size):
     return jnp.clip(jnp.where(ok, -q1 / jnp.where(ok, q2, 1), 0), -size, size)
 
 
+def _held_iterate(torus: Torus, o, d, t0, inv_dn, n_steps: int = CLOSEST_STEPS):
+    """The closest approach's Newton iterates from ``t0``, held fixed under
+    differentiation (see :func:`_closest_approach`)."""
+    frozen, o0, d0 = jax.lax.stop_gradient((torus, o, d))
+    A0, Q0 = _frame(frozen, o0, d0)
+    t = jax.lax.stop_gradient(t0)
+    for _ in range(n_steps):
+        t = t + _newton_step(*_q_slope(frozen, A0, Q0, d0, t, inv_dn))
+    return t
+
+
 def _closest_approach(torus: Torus, o, d, t0, inv_dn, n_steps: int = CLOSEST_STEPS):
     """``t`` of the minimum of ``q`` along the ray near ``t0``: Newton on
     ``q'``, steps limited to the torus size; also returns the unit axis, the
@@ -165,11 +182,7 @@ def _closest_approach(torus: Torus, o, d, t0, inv_dn, n_steps: int = CLOSEST_STE
     the implicit function theorem's ``dt = -dq'/dtheta / q''``, at the cost
     of one evaluation rather than ``n_steps`` (the Jacobian is built in
     forward mode, one tangent per parameter)."""
-    frozen, o0, d0 = jax.lax.stop_gradient((torus, o, d))
-    A0, Q0 = _frame(frozen, o0, d0)
-    t = jax.lax.stop_gradient(t0)
-    for _ in range(n_steps):
-        t = t + _newton_step(*_q_slope(frozen, A0, Q0, d0, t, inv_dn))
+    t = _held_iterate(torus, o, d, t0, inv_dn, n_steps)
     A, Q = _frame(torus, o, d)
     q1, q2, size = _q_slope(torus, A, Q, d, t, inv_dn)
     q2 = jax.lax.stop_gradient(q2)
@@ -387,16 +400,11 @@ def _miss_adjoints(torus: _Fields, o, d, t_safe, inv_dn):
     the time, 160x120 scans within the noise, where XLA fuses the tangents
     with the intersector's)."""
     R, r1, r2 = torus.R, torus.r1, torus.r2
-    A = _unit_axis(torus.axis)[0]
-    Q = tuple(o[i] - torus.center[..., i] for i in range(3))
+    A, Q = _frame(torus, o, d)
     k1, k2 = 1 / (r1 * r1), 1 / (r2 * r2)
 
     # The closest approach (as _closest_approach): the iterations held fixed...
-    frozen, o0, d0 = jax.lax.stop_gradient((torus, o, d))
-    A0, Q0 = _frame(frozen, o0, d0)
-    t0 = jax.lax.stop_gradient(t_safe)
-    for _ in range(CLOSEST_STEPS):
-        t0 = t0 + _newton_step(*_q_slope(frozen, A0, Q0, d0, t0, inv_dn))
+    t0 = _held_iterate(torus, o, d, t_safe, inv_dn)
     # ... and the last step, from t0 with q'' held fixed.
     last = _q_parts(torus, A, Q, d, t0, inv_dn)
     v, dp, P0, y0, Pp, inv_rho0, rp, w0, q1 = last[:9]  # (rp: rho' along the ray)
@@ -505,13 +513,6 @@ def _miss_jvp(primals, tangents):
 
 def _zero(t) -> bool:
     return isinstance(t, SymbolicZero)
-
-
-def _unit_axis(axis):
-    """The unit axis's x/y/z components and the axis's length."""
-    c = tuple(axis[..., i] for i in range(3))
-    an = jnp.sqrt(_dot(c, c))
-    return tuple(x / an for x in c), an
 
 
 _miss.defjvp(_miss_jvp, symbolic_zeros=True)
