@@ -20,13 +20,18 @@ Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
 With more than ``coarse`` measurements every pass but the last runs on an
 evenly strided subset of ``coarse`` of them (coarse to fine), the last and
 the uncertainty on all. Passes on the same measurements run in one
-``fori_loop``, so each solver is compiled once.
+``fori_loop``, so each solver is compiled once, and each pass reads the
+residuals at its start (for its masks and scale) from the solve before it,
+or, for the first pass of a loop, from an iteration that only evaluates
+them: the residuals are compiled once per loop, inside the solver's
+Jacobian (the jaxopt backend evaluates them separately).
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -215,22 +220,27 @@ class GramDampedNewtonDescent(optx.AbstractDescent):
         return jnp.where(finite, -dy, 0), optx.RESULTS.successful
 
 
-def _ends_at_floor(cls):
+def _ends_early(cls):
     """``cls`` (an optimistix Gauss-Newton solver) that also ends on a step
     its :class:`NoiseFloorTrustRegion` took at the noise floor or found
-    negligible (``floor``)."""
+    negligible (``floor``), and, with ``args.evaluate``, right after its
+    first step, which evaluates the residuals and their Jacobian at the
+    start and accepts it: the solve then returns the start, with that
+    evaluation as its auxiliary output (see :func:`fit_core`'s passes)."""
 
     class Solver(cls):
         def terminate(self, fn, y, args, options, state, tags):
             done, result = super().terminate(fn, y, args, options, state, tags)
-            return done | state.search_state.floor, result
+            floor = getattr(state.search_state, "floor", False)
+            return done | floor | (args.evaluate & ~state.first_step), result
 
     Solver.__name__ = Solver.__qualname__ = cls.__name__
     return Solver
 
 
-_LevenbergMarquardt = _ends_at_floor(optx.LevenbergMarquardt)
-_Dogleg = _ends_at_floor(optx.Dogleg)
+_LevenbergMarquardt = _ends_early(optx.LevenbergMarquardt)
+_Dogleg = _ends_early(optx.Dogleg)
+_GaussNewton = _ends_early(optx.GaussNewton)
 
 
 def _solver(name: str, dtype, settle_accepted: bool = False):
@@ -251,7 +261,7 @@ def _solver(name: str, dtype, settle_accepted: bool = False):
             solver = eqx.tree_at(lambda s: s.descent, solver, GramDampedNewtonDescent())
         return solver
     if name == "gauss-newton":
-        return optx.GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.QR())
+        return _GaussNewton(rtol=rtol, atol=atol, norm=optx.rms_norm, linear_solver=lx.QR())
     raise ValueError(f"solver must be one of {SOLVERS}, got {name!r}")
 
 
@@ -261,20 +271,34 @@ def _residual_fn(kind: str, elliptical: bool):
     return functools.partial(point_residuals, circular=not elliptical)
 
 
+class _SolveArgs(NamedTuple):
+    """What a solve's residual function reads besides the step (see
+    :func:`_solve`); ``evaluate`` makes the solve end after its first
+    evaluation, at the start (see :func:`_ends_early`)."""
+
+    data: tuple
+    valid: jax.Array
+    mask: jax.Array
+    delta: jax.Array
+    theta0: jax.Array
+    S: jax.Array
+    axis0: jax.Array
+    extent: jax.Array
+    evaluate: jax.Array
+
+
 def _raw_residuals(u, args, *, resid, elliptical):
     """The raw residuals of every valid measurement at the scaled step ``u``
     (see :func:`_solve`)."""
-    data, valid, mask, delta, theta0, S, axis0, extent = args
-    dtype = jax.tree.leaves(data)[-1].dtype
-    torus = _params.from_theta((theta0 + S * u).astype(dtype), axis0, elliptical)
-    return resid(torus, *data, valid)
+    dtype = jax.tree.leaves(args.data)[-1].dtype
+    torus = _params.from_theta((args.theta0 + args.S * u).astype(dtype), args.axis0, elliptical)
+    return resid(torus, *args.data, args.valid)
 
 
 def _finish(r, args, *, loss):
     """The residuals optimistix sees, from the raw ones: robust, over the
     pass's mask, divided by the extent (elementwise in ``r``)."""
-    data, valid, mask, delta, theta0, S, axis0, extent = args
-    return jnp.where(mask, robust(r, loss, delta) / extent, 0)
+    return jnp.where(args.mask, robust(r, loss, args.delta) / args.extent, 0)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
@@ -327,12 +351,14 @@ def _zero_tangent(x):
     return np.zeros(jnp.shape(x), jax.dtypes.float0)
 
 
-def _solve(theta0, axis0, data, valid, mask, delta, extent, *, kind, elliptical, loss, solver, backend, max_steps,
-           settle_accepted=False):
+def _solve(theta0, axis0, data, valid, mask, delta, extent, evaluate=False, *, kind, elliptical, loss, solver,
+           backend, max_steps, settle_accepted=False):
     """One robust least-squares solve; returns ``(theta, status, steps,
     at_solution)``, the last ``(J, r)``: the raw residuals of every valid
     measurement at ``theta`` and their Jacobian in ``theta`` (``None`` from
-    the jaxopt backend).
+    the jaxopt backend). With ``evaluate`` (optimistix only) it ends after
+    the first evaluation: ``theta`` is then ``theta0`` and ``at_solution``
+    the residuals and Jacobian there.
 
     optimistix sees a scaled problem: the step ``u = (theta - theta0) / S``
     with ``S`` the torus size for the centre and 1 for the angles and log
@@ -357,7 +383,7 @@ def _solve(theta0, axis0, data, valid, mask, delta, extent, *, kind, elliptical,
     def fn(u, args):
         return _dense_jacobian(raw, finish, u, args)
 
-    args = (data, valid, mask, delta, theta0, S, axis0, extent)
+    args = _SolveArgs(data, valid, mask, delta, theta0, S, axis0, extent, jnp.asarray(evaluate))
     u0 = jnp.zeros_like(theta0)
     if backend == "jaxopt":
         from ._jaxopt import least_squares
@@ -415,6 +441,23 @@ def _report_jacobian_jvp(resid, elliptical, primals, tangents):
     exact = functools.partial(_report_jacobian_of, resid, elliptical, valid=valid)
     _, (dJ, dr) = jax.jvp(exact, (torus, data), (d_torus, d_data))
     return (J, r), (dJ, dr)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _held_residuals(resid, r, torus, data, valid):
+    """``r``: the raw residuals at ``torus``, as a solve's last evaluation
+    there returned them (optimistix's auxiliary output, which optimistix
+    does not differentiate), for the next pass's masks and scale without
+    evaluating them again. Differentiated, they are ``resid(torus, *data,
+    valid)``'s."""
+    return r
+
+
+@_held_residuals.defjvp
+def _held_residuals_jvp(resid, primals, tangents):
+    r, torus, data, valid = primals
+    _, dr = jax.jvp(lambda t, d: resid(t, *d, valid), (torus, data), tuple(tangents[1:3]))
+    return r, dr
 
 
 def _theta_of_report_jacobian(torus, solved_axis, axis0, elliptical):
@@ -508,9 +551,23 @@ def fit_core(
     # the last run on an evenly strided subset of them (coarse to fine: they
     # take most of the steps, the last starts near the answer); else all run
     # on all of them in one loop (traced and compiled once).
-    def one_pass(i, carry, data=data, valid=valid, settle_accepted=False):
+    #
+    # Each pass reads the residuals at its start from the carry: the
+    # optimistix solves return those at their solution (their last
+    # evaluation, which the uncertainty reads too), and the first pass on
+    # each set of measurements is preceded by an iteration that only
+    # evaluates them (a solve that ends after its first evaluation, at the
+    # start). The program then holds one copy of the residuals, inside the
+    # solver's Jacobian, rather than that and another to evaluate them alone
+    # (the jaxopt backend, whose solve returns no residuals, evaluates them).
+    held = backend != "jaxopt"
+
+    def one_pass(i, carry, data=data, valid=valid, settle_accepted=False, evaluation=None):
         current, _, steps = carry[:3]
-        r = resid(current, *data, valid)
+        if held:
+            r = _held_residuals(resid, jax.lax.stop_gradient(carry[3][1]), current, data, valid)
+        else:
+            r = resid(current, *data, valid)
         if loss == "linear":
             # Plain least squares: it keeps every measurement.
             mask = valid
@@ -532,23 +589,43 @@ def fit_core(
             polish = i == 2
             sigma = robust_sigma(current, r, valid)
             keep = jnp.abs(r) <= jnp.where(polish, POLISH_BAND, REJECT) * sigma
-            mask = jnp.where(i == 0, valid, valid & keep)
+            mask = jnp.where(i <= 0, valid, valid & keep)
             delta = scale_of(current, r, mask, jnp.where(polish, POLISH_SCALE, _TUNING[loss]))
         extent = current.R + current.r1 + jnp.linalg.norm(current.center - first)
+        evaluate = False if evaluation is None else i == evaluation
         theta, status, k, at_solution = solve(
             _params.to_theta(current, elliptical), current.axis, data, valid, mask, delta,
-            jax.lax.stop_gradient(extent), settle_accepted=settle_accepted,
+            jax.lax.stop_gradient(extent), evaluate, settle_accepted=settle_accepted,
         )
         new = _params.from_theta(theta, current.axis, elliptical)
-        out = (new, jnp.asarray(status, jnp.int32), steps + jnp.asarray(k, jnp.int32))
-        # The last pass's residuals and Jacobian (in theta about its axis),
-        # for the uncertainty.
-        return out if at_solution is None else (*out, at_solution, current.axis)
+        # (An evaluation keeps the torus as it was, and its tangents: the
+        # solve's implicit derivative assumes a solution.)
+        new = jax.tree.map(lambda a, b: jnp.where(evaluate, a, b), current, new)
+        out = (new, jnp.asarray(status, jnp.int32), steps + jnp.where(evaluate, 0, jnp.asarray(k, jnp.int32)))
+        # The residuals and Jacobian (in theta about its axis) at the
+        # solution, for the next pass and the uncertainty.
+        return (*out, at_solution, current.axis) if held else out
+
+    def initial(torus, n):
+        # The carry of a loop of passes: with held residuals, room for the
+        # residuals and Jacobian at the solution (and the axis they are about).
+        carry = (torus, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
+        if not held:
+            return carry
+        p = _params.n_params(elliptical)
+        rdtype = jax.tree.leaves(data)[-1].dtype
+        return (*carry, (jnp.zeros((n, p), rdtype), jnp.zeros((n,), rdtype)), torus.axis)
+
+    def passes(first, stop, carry, **kwargs):
+        # Passes first .. stop - 1 in one loop, with held residuals after an
+        # evaluation (iteration first - 1).
+        lo = first - 1 if held else first
+        body = functools.partial(one_pass, evaluation=lo if held else None, **kwargs)
+        return jax.lax.fori_loop(lo, stop, body, carry)
 
     # (A given loss_scale is kept in every pass: no polish then.)
     n_passes = 2 if loss == "linear" or loss_scale is not None else 3
     start = _params.from_theta(_params.to_theta(init, elliptical), init.axis, elliptical)
-    carry = (start, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
     n = valid.shape[0]
     if n > coarse:
         # All passes but the last on the subset (one loop: one compiled
@@ -558,16 +635,11 @@ def fit_core(
         # an accepted step below the settle size (what is left is ~1/4 of
         # that).
         sub = jnp.arange(coarse) * (n // coarse)
-        subset = functools.partial(one_pass, data=jax.tree_util.tree_map(lambda x: x[sub], data), valid=valid[sub])
-        carry = jax.lax.fori_loop(0, n_passes - 1, lambda i, c: subset(i, c)[:3], carry)
-        last = one_pass(n_passes - 1, carry, settle_accepted=True)
+        carry = passes(0, n_passes - 1, initial(start, coarse), data=jax.tree_util.tree_map(lambda x: x[sub], data),
+                       valid=valid[sub])
+        last = passes(n_passes - 1, n_passes, (*carry[:3], *initial(carry[0], n)[3:]), settle_accepted=True)
     else:
-        if backend != "jaxopt":
-            # Room in the loop's carry for the last pass's (J, r) and axis.
-            p = _params.n_params(elliptical)
-            rdtype = jax.tree.leaves(data)[-1].dtype
-            carry = (*carry, (jnp.zeros((n, p), rdtype), jnp.zeros((n,), rdtype)), start.axis)
-        last = jax.lax.fori_loop(0, n_passes, one_pass, carry)
+        last = passes(0, n_passes, initial(start, n))
     torus, status, steps = last[:3]
     solved = torus
     torus = _canonical_sign(torus, first if kind == "depth" else None)
