@@ -304,15 +304,51 @@ def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
         return res.torus.R
 
     # Jitted: one program for the fit and its adjoint (eagerly, JAX compiles
-    # the linearised and transposed pieces one by one, 45 s against 37).
-    g = jax.jit(jax.grad(R_of))(t)
+    # the linearised and transposed pieces one by one, 45 s against 37),
+    # which the finite differences call too (rather than compiling the fit
+    # alone as well).
+    R_and_grad = jax.jit(jax.value_and_grad(R_of))
+    _, g = R_and_grad(t)
     assert np.all(np.isfinite(np.asarray(g)))
     rng = np.random.default_rng(2)
     for _ in range(2):
         v = jnp.asarray(rng.normal(size=t.shape))
         h = 1e-5
-        fd = (float(R_of(t + h * v)) - float(R_of(t - h * v))) / (2 * h)
+        fd = (float(R_and_grad(t + h * v)[0]) - float(R_and_grad(t - h * v)[0])) / (2 * h)
         np.testing.assert_allclose(float(jnp.dot(g, v)), fd, rtol=1e-5, atol=1e-9)
+
+
+def test_grad_of_a_robust_point_fit_matches_finite_differences():
+    # The default robust loss with its scale estimated, on noisy points with
+    # 5% outliers: the fitted R depends on the points through every pass's
+    # solution (the implicit adjoint, which takes the residuals' second
+    # derivatives: they are not zero at a noisy optimum) and through the
+    # scales (MAD) of the residuals each pass starts from (the held
+    # residuals' derivatives). Point residuals keep it cheap; the depth
+    # fit's adjoint is the same code.
+    rng = np.random.default_rng(5)
+    C, A = np.array([0.1, -0.2, 0.3]), np.array([0.3, 0.1, 1.0]) / np.linalg.norm([0.3, 0.1, 1.0])
+    u, v = rng.uniform(0, 2 * np.pi, (2, 600))
+    e1 = np.cross(A, [1.0, 0, 0])
+    e1 /= np.linalg.norm(e1)
+    radial = np.cos(u)[:, None] * e1 + np.sin(u)[:, None] * np.cross(A, e1)
+    pts = C + (0.4 + 0.12 * np.cos(v))[:, None] * radial + (0.12 * np.sin(v))[:, None] * A
+    pts += 0.002 * rng.normal(size=pts.shape)
+    pts[:30] += 0.05 * rng.normal(size=(30, 3))
+    pts = jnp.asarray(pts)
+    start = Torus(jnp.asarray(C + 0.01), jnp.asarray(A), jnp.asarray(0.408), jnp.asarray(0.1164), jnp.asarray(0.1164))
+
+    def R_of(p):
+        res = torusfit.fit_core((p,), jnp.ones(p.shape[0], bool), start, jax.random.key(0), kind="points")
+        return res.torus.R
+
+    R_and_grad = jax.jit(jax.value_and_grad(R_of))
+    _, g = R_and_grad(pts)
+    for k in range(3):
+        v = jnp.asarray(np.random.default_rng(k).normal(size=pts.shape))
+        h = 1e-7
+        fd = (float(R_and_grad(pts + h * v)[0]) - float(R_and_grad(pts - h * v)[0])) / (2 * h)
+        np.testing.assert_allclose(float(jnp.sum(g * v)), fd, rtol=1e-4)
 
 
 def test_the_reused_uncertainty_jacobian_differentiates_as_the_direct_one():

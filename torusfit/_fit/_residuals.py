@@ -300,14 +300,15 @@ def point_residuals(
     pos = rho2 > 0
     u = jnp.where(pos, jnp.sqrt(jnp.where(pos, rho2, 1)), 0) - torus.R
     if circular:
-        # n . (u, y) - r with the unit direction n held fixed: the distance,
-        # with its exact first derivatives (envelope theorem), finite also
-        # on the tube's centre circle, where any direction will do.
-        su, sy = jax.lax.stop_gradient((u, y))
-        norm = jnp.hypot(su, sy)
-        ok = norm > 0
-        inv = 1 / jnp.where(ok, norm, 1)
-        r = jnp.where(ok, su * inv, 1) * u + jnp.where(ok, sy * inv, 0) * y - torus.r1
+        # |(u, y)| - r: the distance, with exact derivatives of every order
+        # (the implicit derivative of a fit takes second ones: holding the
+        # direction of (u, y) fixed left them out, and jax.grad of a point
+        # fit of noisy points 2-8% off finite differences); zero first
+        # derivatives in u, y on the tube's centre circle, where the
+        # direction is undefined.
+        n2 = u * u + y * y
+        ok = n2 > 0
+        r = jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1)), 0) - torus.r1
     else:
         r = ellipse_signed_distance(u, y, torus.r1, torus.r2)
     return jnp.where(valid & jnp.isfinite(r), r, 0)
