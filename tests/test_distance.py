@@ -347,6 +347,38 @@ def test_gradients_match_finite_differences():
     np.testing.assert_allclose(np.linalg.norm(Jp, axis=1), 1, atol=1e-12)
 
 
+def test_second_derivatives_match_the_reference():
+    # A fit's implicit derivative takes the residuals' second derivatives:
+    # the Hessian in (u, y, a, b) against central second differences of the
+    # mpmath distance, at points off the evolute (outside, and inside by up
+    # to half the smallest radius of curvature), eccentricities up to 5.
+    rng = np.random.default_rng(8)
+    a, b = rng.uniform(0.2, 1.0, (2, 6))
+    a[:2] = 5 * b[:2]  # flat ones
+    phi = rng.uniform(0, 2 * np.pi, 6)
+    foot = np.stack([a * np.cos(phi), b * np.sin(phi)], 1)
+    normal = np.stack([b * np.cos(phi), a * np.sin(phi)], 1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    rho_min = np.minimum(a, b) ** 2 / np.maximum(a, b)
+    offset = np.concatenate([[-0.5, 0.8], rng.uniform(-0.5, 2.0, 4)]) * np.where(np.arange(6) < 2, rho_min, 1)
+    x = np.concatenate([foot + offset[:, None] * normal, a[:, None], b[:, None]], 1)  # (u, y, a, b) per row
+
+    hess = np.asarray(jax.vmap(jax.hessian(lambda v: ellipse_signed_distance(*v)))(jnp.asarray(x)))
+    h = 1e-4
+    eye = np.eye(4) * h
+    for k in range(len(x)):
+        def f(*shifts):
+            v = x[k] + sum(shifts, np.zeros(4))
+            return mp_ellipse_signed_distance(*(np.array([c]) for c in v))[0]
+
+        ref = np.empty((4, 4))
+        for i in range(4):
+            for j in range(i, 4):
+                ref[i, j] = ref[j, i] = (f(eye[i], eye[j]) - f(eye[i], -eye[j]) - f(-eye[i], eye[j])
+                                         + f(-eye[i], -eye[j])) / (4 * h * h)
+        np.testing.assert_allclose(hess[k], ref, atol=2e-5 * max(1.0, np.abs(ref).max()), err_msg=str(x[k]))
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 @pytest.mark.parametrize("r2", [0.5, 0.25, 0.8])
 def test_gradients_finite_at_special_points(dtype, r2):

@@ -29,13 +29,14 @@ distance, eccentricities up to 1000, on the axes and at the centre: 5 steps
 reach float32 round-off and 6 float64 round-off; points at the evolute's cusp
 (the worst case) need 6 and 11. The loop runs 7 (float32) or 12 (float64).
 
-Derivatives do not go through the iterations: the closest point is held
-fixed (``stop_gradient``) and the distance is written as
-``n . (p - x(params))`` with ``n`` the unit outward normal at the closest
-point ``x``. By the envelope theorem this has the exact first derivatives with
-respect to the point and every torus field, and it is smooth on the surface
-(where ``|p - x|`` would give NaN gradients). Second derivatives lack the
-curvature of the foot point and are not exact.
+Derivatives do not go through the iterations. The distance is
+``n . (p - x)`` with ``n`` the unit outward normal at the closest point
+``x``; its first derivatives are those with ``x`` held fixed (the envelope
+theorem: exact with respect to the point and every torus field, and smooth
+on the surface, where ``|p - x|`` would give NaN gradients), and ``x``
+itself moves by the implicit function theorem on its normality condition,
+so that second derivatives (which the implicit derivative of a fit takes)
+are exact too.
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def _closest_first_quadrant(y0, y1, e0, e1):
 
     Requires ``y0, y1 >= 0`` and ``e0 >= e1 > 0``. Returns the normalised
     coordinates ``(c0, c1) = (x0/e0, x1/e1)``, a unit vector with ``c >= 0``.
-    Not differentiated (callers wrap it in ``stop_gradient``).
+    Not differentiated (its caller :func:`_foot` has its own derivative rule).
     """
     dtype = y0.dtype
     tiny = jnp.finfo(dtype).tiny
@@ -174,28 +175,72 @@ def ellipse_signed_distance(
         The Euclidean distance to the nearest ellipse point, negative inside.
         First derivatives with respect to every argument are exact (envelope
         theorem) and finite everywhere, including on the curve, at the centre
-        and on the axes.
+        and on the axes; second derivatives are exact too (the foot point's
+        by the implicit function theorem), except where the foot point is
+        not unique (the evolute, where they are unbounded).
     """
     u, y, a, b = jnp.broadcast_arrays(*(jnp.asarray(x) for x in (u, y, a, b)))
     dtype = jnp.result_type(u, y, a, b, float)
-    u, y, a, b = (x.astype(dtype) for x in (u, y, a, b))
+    return _ellipse_distance(*(x.astype(dtype) for x in (u, y, a, b)))
 
-    su = jax.lax.stop_gradient(u)
-    sy = jax.lax.stop_gradient(y)
-    sa = jax.lax.stop_gradient(a)
-    sb = jax.lax.stop_gradient(b)
-    swap = sb > sa
-    e0 = jnp.maximum(sa, sb)
-    e1 = jnp.minimum(sa, sb)
-    au, ay = jnp.abs(su), jnp.abs(sy)
+
+@jax.custom_jvp
+def _foot(u, y, a, b):
+    """``(cu, cy)``, a unit vector: the ellipse's point nearest ``(u, y)`` is
+    ``(a cu, b cy)``. Differentiated, it moves as the implicit function
+    theorem says, on the condition that ``(u, y)`` minus that point is
+    normal to the ellipse."""
+    swap = b > a
+    e0 = jnp.maximum(a, b)
+    e1 = jnp.minimum(a, b)
+    au, ay = jnp.abs(u), jnp.abs(y)
     c0, c1 = _closest_first_quadrant(jnp.where(swap, ay, au), jnp.where(swap, au, ay), e0, e1)
-    cu = jnp.where(swap, c1, c0) * jnp.where(su < 0, -1, 1).astype(dtype)
-    cy = jnp.where(swap, c0, c1) * jnp.where(sy < 0, -1, 1).astype(dtype)
-    # Outward unit normal at the foot point (gradient of the implicit form).
-    nu, ny = cu / sa, cy / sb
-    nn = jnp.hypot(nu, ny)
-    nu, ny = nu / nn, ny / nn
+    cu = jnp.where(swap, c1, c0) * jnp.where(u < 0, -1, 1).astype(u.dtype)
+    cy = jnp.where(swap, c0, c1) * jnp.where(y < 0, -1, 1).astype(u.dtype)
+    return cu, cy
+
+
+@_foot.defjvp
+def _foot_jvp(primals, tangents):
+    u, y, a, b = primals
+    du, dy, da, db = tangents
+    cu, cy = _foot(u, y, a, b)
+    # With (cu, cy) = (cos phi, sin phi) the foot point F = (a cu, b cy)
+    # solves g = (p - F) . dF/dphi = b cu (y - b cy) - a cy (u - a cu) = 0;
+    # dg/dphi = -|dF/dphi|^2 - (p - F) . F < 0 off the evolute.
+    g_phi = -(a * a * cy * cy + b * b * cu * cu) - a * cu * (u - a * cu) - b * cy * (y - b * cy)
+    dg = -a * cy * du + b * cu * dy + cy * (2 * a * cu - u) * da + cu * (y - 2 * b * cy) * db
+    ok = g_phi < 0
+    dphi = jnp.where(ok, -dg / jnp.where(ok, g_phi, -1), 0)
+    return (cu, cy), (-cy * dphi, cu * dphi)
+
+
+@jax.custom_jvp
+def _ellipse_distance(u, y, a, b):
+    cu, cy = _foot(u, y, a, b)
+    nu, ny = _unit_normal(cu, cy, a, b)
     return nu * (u - a * cu) + ny * (y - b * cy)
+
+
+@_ellipse_distance.defjvp
+def _ellipse_distance_jvp(primals, tangents):
+    # The envelope theorem: the foot point's own motion changes the distance
+    # only to second order, so the first derivatives are those at a held
+    # foot point (finite everywhere); differentiated again, the foot point
+    # moves (_foot's rule) and gives the curvature.
+    u, y, a, b = primals
+    du, dy, da, db = tangents
+    cu, cy = _foot(u, y, a, b)
+    nu, ny = _unit_normal(cu, cy, a, b)
+    return nu * (u - a * cu) + ny * (y - b * cy), nu * (du - cu * da) + ny * (dy - cy * db)
+
+
+def _unit_normal(cu, cy, a, b):
+    """The outward unit normal at the ellipse's point ``(a cu, b cy)``
+    (the gradient of its implicit form there, normalised)."""
+    nu, ny = cu / a, cy / b
+    nn = jnp.hypot(nu, ny)
+    return nu / nn, ny / nn
 
 
 def meridian_coordinates(
