@@ -562,12 +562,12 @@ def fit_core(
     # (the jaxopt backend, whose solve returns no residuals, evaluates them).
     held = backend != "jaxopt"
 
-    def one_pass(i, carry, data=data, valid=valid, settle_accepted=False, evaluation=None):
+    def one_pass(i, carry, data=data, valid=valid, settle_accepted=False, evaluation=None, fresh=not held):
         current, _, steps = carry[:3]
-        if held:
-            r = _held_residuals(resid, jax.lax.stop_gradient(carry[3][1]), current, data, valid)
-        else:
+        if fresh:
             r = resid(current, *data, valid)
+        else:
+            r = _held_residuals(resid, jax.lax.stop_gradient(carry[3][1]), current, data, valid)
         if loss == "linear":
             # Plain least squares: it keeps every measurement.
             mask = valid
@@ -637,7 +637,10 @@ def fit_core(
         sub = jnp.arange(coarse) * (n // coarse)
         carry = passes(0, n_passes - 1, initial(start, coarse), data=jax.tree_util.tree_map(lambda x: x[sub], data),
                        valid=valid[sub])
-        last = passes(n_passes - 1, n_passes, (*carry[:3], *initial(carry[0], n)[3:]), settle_accepted=True)
+        # (The last pass evaluates the residuals on all measurements alone:
+        # an evaluation with the Jacobian there, which its solve's first step
+        # repeats, took a 640x480 elbow's fit 1.11x as long.)
+        last = one_pass(n_passes - 1, (*carry[:3], *initial(carry[0], n)[3:]), settle_accepted=True, fresh=True)
     else:
         last = passes(0, n_passes, initial(start, n))
     torus, status, steps = last[:3]
