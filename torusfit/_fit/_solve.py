@@ -24,7 +24,8 @@ the uncertainty on all. Passes on the same measurements run in one
 residuals at its start (for its masks and scale) from the solve before it,
 or, for the first pass of a loop, from an iteration that only evaluates
 them: the residuals are compiled once per loop, inside the solver's
-Jacobian (the jaxopt backend evaluates them separately).
+Jacobian. (The last pass after a coarse loop, on all measurements, and the
+jaxopt backend evaluate them alone.)
 """
 
 from __future__ import annotations
@@ -559,7 +560,8 @@ def fit_core(
     # evaluates them (a solve that ends after its first evaluation, at the
     # start). The program then holds one copy of the residuals, inside the
     # solver's Jacobian, rather than that and another to evaluate them alone
-    # (the jaxopt backend, whose solve returns no residuals, evaluates them).
+    # (the jaxopt backend, whose solve returns no residuals, evaluates them,
+    # as does the last pass after a coarse loop: see below).
     held = backend != "jaxopt"
 
     def one_pass(i, carry, data=data, valid=valid, settle_accepted=False, evaluation=None, fresh=not held):
