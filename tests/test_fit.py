@@ -254,8 +254,8 @@ def test_an_int_key_is_a_seed():
         _key(True)
 
 
-def _small_problem(dtype, seed=3):
-    scan = data_synth.synth("random", seed=seed, noise=False)
+def _small_problem(dtype, seed=3, noise=False):
+    scan = data_synth.synth("random", seed=seed, noise=noise)
     o, d = scan.rays()
     depth = np.asarray(scan.depth, np.float64)
     valid = np.isfinite(depth)
@@ -295,7 +295,10 @@ def test_jaxopt_backend_agrees_with_optimistix():
 
 
 def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
-    o, d, t, truth = _small_problem(jnp.float64)
+    # Noisy depths: at a noisy optimum the residuals are not zero, so the
+    # implicit adjoint's second derivatives of the intersector (and the
+    # continuation) count; on exact data they drop out.
+    o, d, t, truth = _small_problem(jnp.float64, noise=True)
     valid = jnp.ones(t.shape, bool)
     key = jax.random.key(0)
 
@@ -313,9 +316,9 @@ def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
     rng = np.random.default_rng(2)
     for _ in range(2):
         v = jnp.asarray(rng.normal(size=t.shape))
-        h = 1e-5
+        h = 1e-6
         fd = (float(R_and_grad(t + h * v)[0]) - float(R_and_grad(t - h * v)[0])) / (2 * h)
-        np.testing.assert_allclose(float(jnp.dot(g, v)), fd, rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(float(jnp.dot(g, v)), fd, rtol=1e-6, atol=1e-10)
 
 
 def test_grad_of_a_robust_point_fit_matches_finite_differences():
