@@ -217,9 +217,7 @@ def _foot_jvp(primals, tangents):
 
 @jax.custom_jvp
 def _ellipse_distance(u, y, a, b):
-    cu, cy = _foot(u, y, a, b)
-    nu, ny = _unit_normal(cu, cy, a, b)
-    return nu * (u - a * cu) + ny * (y - b * cy)
+    return _distance_at_foot(u, y, a, b)[0]
 
 
 @_ellipse_distance.defjvp
@@ -228,19 +226,20 @@ def _ellipse_distance_jvp(primals, tangents):
     # only to second order, so the first derivatives are those at a held
     # foot point (finite everywhere); differentiated again, the foot point
     # moves (_foot's rule) and gives the curvature.
-    u, y, a, b = primals
     du, dy, da, db = tangents
+    dist, (cu, cy), (nu, ny) = _distance_at_foot(*primals)
+    return dist, nu * (du - cu * da) + ny * (dy - cy * db)
+
+
+def _distance_at_foot(u, y, a, b):
+    """The signed distance ``n . (p - F)``, the foot point's ``(cu, cy)``
+    (``F = (a cu, b cy)``) and the outward unit normal ``n`` there (the
+    gradient of the implicit form, normalised)."""
     cu, cy = _foot(u, y, a, b)
-    nu, ny = _unit_normal(cu, cy, a, b)
-    return nu * (u - a * cu) + ny * (y - b * cy), nu * (du - cu * da) + ny * (dy - cy * db)
-
-
-def _unit_normal(cu, cy, a, b):
-    """The outward unit normal at the ellipse's point ``(a cu, b cy)``
-    (the gradient of its implicit form there, normalised)."""
     nu, ny = cu / a, cy / b
     nn = jnp.hypot(nu, ny)
-    return nu / nn, ny / nn
+    nu, ny = nu / nn, ny / nn
+    return nu * (u - a * cu) + ny * (y - b * cy), (cu, cy), (nu, ny)
 
 
 def meridian_coordinates(

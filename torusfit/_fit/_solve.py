@@ -641,8 +641,9 @@ def fit_core(
                        valid=valid[sub])
         # (The last pass evaluates the residuals on all measurements alone:
         # an evaluation with the Jacobian there, which its solve's first step
-        # repeats, took a 640x480 elbow's fit 1.11x as long.)
-        last = one_pass(n_passes - 1, (*carry[:3], *initial(carry[0], n)[3:]), settle_accepted=True, fresh=True)
+        # repeats, took a 640x480 elbow's fit 1.11x as long.) A fresh pass
+        # reads only the torus, status and steps of its carry.
+        last = one_pass(n_passes - 1, carry[:3], settle_accepted=True, fresh=True)
     else:
         last = passes(0, n_passes, initial(start, n))
     torus, status, steps = last[:3]
