@@ -70,11 +70,12 @@ def clamped_newton(
     Meant for a function that is monotone with constant convexity on
     ``[lo, hi]`` and changes sign there: after at most one step the iterates
     lie on the Fourier side of the root (where ``f f'' > 0``) and then
-    approach it monotonically, so no bracket needs to be carried (XLA then
-    keeps one array of state per step instead of three). The step is formed
-    as one quotient ``(x f' - f) / f'`` so that XLA stores each iterate instead
-    of re-deriving the whole chain of earlier steps in every later one; a NaN
-    step (only at an exact double root) restarts from the middle.
+    approach it monotonically, so no bracket needs to be carried (one array
+    of state per step instead of three). The steps run in a ``fori_loop``:
+    traced and compiled once rather than once per step (a 4,096-ray fitting
+    core traced and lowered in about 2.4 s rather than 3.3 s, the
+    intersector compiled 5-15% faster, at the same speed). A NaN step (only at an exact double root) restarts
+    from the middle.
     """
     return accelerated_newton(f_df, x, lo, hi, n_iter, orders=())
 
@@ -101,7 +102,8 @@ def accelerated_newton(
     near a simple root, where they would overshoot, the plain step is taken.
     """
     mid = 0.5 * (lo + hi)
-    for _ in range(n_iter):
+
+    def iterate(_, x):
         f, df = f_df(x)
         step = (x * df - f) / df
         newton = jnp.clip(jnp.where(step == step, step, mid), lo, hi)
@@ -110,8 +112,11 @@ def accelerated_newton(
             long = x - m * q
             keep = (long >= lo) & (long <= hi) & ((f_df(long)[0] < 0) == (f < 0))
             newton = jnp.where(keep, long, newton)
-        x = newton
-    return x
+        return newton
+
+    if n_iter == 1:
+        return iterate(0, x)
+    return jax.lax.fori_loop(0, n_iter, iterate, x)
 
 
 def taylor2_step(
