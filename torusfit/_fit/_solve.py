@@ -137,9 +137,10 @@ class NoiseFloorTrustRegion(optx.AbstractSearch):
     Accepted steps, however small, go on: a creep that lowers the loss
     reaches the minimum that the short-arc refits compare (ending on small
     accepted steps too left one of them 3 standard errors short of it,
-    flagged as another minimum). With ``settle_accepted`` (the fine pass
-    after a coarse one, which starts near its optimum) an accepted step
-    below ``settle`` also ends the solve, after it is taken.
+    flagged as another minimum). With ``settle_accepted`` (the passes before
+    the last, whose end the next pass starts from, and the fine pass after
+    a coarse one, which starts near its optimum) an accepted step below
+    ``settle`` also ends the solve, after it is taken.
     """
 
     rtol: float
@@ -595,9 +596,12 @@ def fit_core(
             delta = scale_of(current, r, mask, jnp.where(polish, POLISH_SCALE, _TUNING[loss]))
         extent = current.R + current.r1 + jnp.linalg.norm(current.center - first)
         evaluate = False if evaluation is None else i == evaluation
+        # A pass before the last also ends on an accepted step below the
+        # settle size: the next pass starts from where it ends.
+        settle = jnp.asarray(settle_accepted) | (i < n_passes - 1)
         theta, status, k, at_solution = solve(
             _params.to_theta(current, elliptical), current.axis, data, valid, mask, delta,
-            jax.lax.stop_gradient(extent), evaluate, settle_accepted=settle_accepted,
+            jax.lax.stop_gradient(extent), evaluate, settle_accepted=settle,
         )
         new = _params.from_theta(theta, current.axis, elliptical)
         # (An evaluation keeps the torus as it was, and its tangents: the
