@@ -326,14 +326,40 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
     rn = jnp.sqrt(_dot(ref, ref))
     ref = tuple(ri / rn for ri in ref)
     side = (A[1] * ref[2] - A[2] * ref[1], A[2] * ref[0] - A[0] * ref[2], A[0] * ref[1] - A[1] * ref[0])
-    t_best = inf
-    for i in reversed(range(len(change))):
-        x = polish(xs[i], xs[i + 1], i % 2 == 1, gs[i], gs[i + 1])
+    # Whether a point lies in the sweep, from its bearing (c, s) about the
+    # axis without an arctan2: phi <= sweep is sin(sweep - phi) >= 0 on the
+    # half turn that ends at the sweep's end (phi in [0, pi] for sweeps up
+    # to pi; beyond, every phi in [0, pi] is inside and phi in (pi, 2 pi)
+    # by that test).
+    cw, sw = jnp.cos(sweep), jnp.sin(sweep)
+    wide = sweep > math.pi
+
+    def in_sweep(x):
         Xp = _axpy(x, ep, X0p)
-        phi = jnp.arctan2(_dot(Xp, side), _dot(Xp, ref))
-        phi = jnp.where(phi < 0, phi + 2 * math.pi, phi)
+        c, s = _dot(Xp, ref), _dot(Xp, side)
+        upper, before_end = s >= 0, sw * c - cw * s >= 0
+        return jnp.where(wide, upper | before_end, upper & before_end)
+
+    # The quartic has at most four real roots, so at most four pieces hold
+    # one: slot k takes the k-th such piece along the ray (its ends, their
+    # g, its Fourier end and whether it exists, as floats), and only the
+    # slots are polished, four polishes rather than six.
+    zero = jnp.zeros_like(xs[0])
+    slots = [(xs[0], xs[1], zero, gs[0], gs[1], zero)] * 4
+    count = jnp.zeros(jnp.shape(change[0]), jnp.int32)
+    for i, ch in enumerate(change):
+        piece = (xs[i], xs[i + 1], zero + (i % 2), gs[i], gs[i + 1], zero + 1)
+        slots = [tuple(jnp.where(ch & (count == k), a, b) for a, b in zip(piece, slot)) for k, slot in enumerate(slots)]
+        count = count + ch
+    t_best = inf
+    for slot in reversed(slots):
+        # (Divided by an exact 1, the slot and its root: XLA then stores them
+        # rather than re-running the selection chain and the polish in each
+        # consumer, which ran 2.5x slower.)
+        xl, xr, start_right, g_l, g_r, has = (v / one for v in slot)
+        x = polish(xl, xr, start_right > 0.5, g_l, g_r) / one
         t = to_t(x)
-        ok = candidate & change[i] & (phi <= sweep) & (t > t_min) & (t <= t_max_pad)
+        ok = candidate & (has > 0.5) & in_sweep(x) & (t > t_min) & (t <= t_max_pad)
         t_best = jnp.where(ok, jnp.minimum(t, t_max), t_best)
     return t_best
 
