@@ -71,11 +71,11 @@ def clamped_newton(
     ``[lo, hi]`` and changes sign there: after at most one step the iterates
     lie on the Fourier side of the root (where ``f f'' > 0``) and then
     approach it monotonically, so no bracket needs to be carried (one array
-    of state per step instead of three). The steps run in a ``fori_loop``:
+    of state per step instead of three). The steps run in a ``fori_loop``,
     traced and compiled once rather than once per step (a 4,096-ray fitting
     core traced and lowered in about 2.4 s rather than 3.3 s, the
-    intersector compiled 5-15% faster, at the same speed). A NaN step (only at an exact double root) restarts
-    from the middle.
+    intersector compiled 5-15% faster, at the same speed). A NaN step (only
+    at an exact double root) restarts from the middle.
     """
     return accelerated_newton(f_df, x, lo, hi, n_iter, orders=())
 
