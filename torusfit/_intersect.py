@@ -331,6 +331,8 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
     # half turn that ends at the sweep's end (phi in [0, pi] for sweeps up
     # to pi; beyond, every phi in [0, pi] is inside and phi in (pi, 2 pi)
     # by that test).
+    # (A traced sweep is not checked: outside (0, 2 pi) the test keeps
+    # arctan2's meaning, nothing at or below 0, the whole ring from 2 pi.)
     cw, sw = jnp.cos(sweep), jnp.sin(sweep)
     wide = sweep > math.pi
 
@@ -338,7 +340,8 @@ def _first_root(C, A, R, r1, r2, o, d, t_min, t_max, segment, entry_only=False):
         Xp = _axpy(x, ep, X0p)
         c, s = _dot(Xp, ref), _dot(Xp, side)
         upper, before_end = s >= 0, sw * c - cw * s >= 0
-        return jnp.where(wide, upper | before_end, upper & before_end)
+        inside = jnp.where(wide, upper | before_end, upper & before_end)
+        return (inside | (sweep >= 2 * math.pi)) & (sweep > 0)
 
     # The quartic has at most four real roots, so at most four pieces hold
     # one: slot k takes the k-th such piece along the ray (its ends, their
