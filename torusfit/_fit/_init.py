@@ -667,7 +667,7 @@ def initial_guess(
     n_spine: int = 16,
     sample_size: int = 12,
     n_points: int = 2048,
-    n_score: int = 512,
+    n_score: int = 256,
     n_irls: int = 4,
     n_polish: int = 6,
 ) -> tuple[Torus, InitInfo]:
@@ -745,7 +745,7 @@ def initial_guess_from_depth(
     n_spine: int = 16,
     sample_size: int = 12,
     n_points: int = 2048,
-    n_score: int = 512,
+    n_score: int = 256,
     n_irls: int = 4,
     n_polish: int = 6,
 ) -> tuple[Torus, InitInfo]:
