@@ -529,7 +529,8 @@ def test_damped_step_solves_the_stacked_least_squares_problem():
     for step_size in (1e-4, 1.0, 1e4):
         dy, result = descent.step(jnp.asarray(step_size, jnp.float64), state)
         lam = 1 / step_size
-        ridge = _solve.RIDGE * (np.trace(J.T @ J) + 7 * lam) / 7
+        rest = J[np.argsort(-np.sum(J * J, 1))[_solve.LONG_ROWS:]]  # (the ridge leaves the longest rows out)
+        ridge = _solve.RIDGE * (np.trace(rest.T @ rest) + 7 * lam) / 7
         A = np.vstack([J, np.sqrt(lam + ridge) * np.eye(7)])
         ref = np.linalg.lstsq(A, -np.concatenate([r, np.zeros(7)]), rcond=None)[0]
         assert result == optx.RESULTS.successful
@@ -537,6 +538,37 @@ def test_damped_step_solves_the_stacked_least_squares_problem():
     # A vanishing trust region is a vanishing step, not NaN.
     dy, _ = descent.step(jnp.asarray(0.0, jnp.float64), state)
     assert np.all(np.asarray(dy) == 0)
+
+
+def test_huge_jacobian_rows_do_not_stall_the_float32_step():
+    # A ray within rounding of tangency has depth derivatives ~1 / sqrt of
+    # its discriminant: on one benchmark scan a row a million times the
+    # others' held all but 1e-7 of J^T J, float32 lost the rest, and the
+    # steps came out 10^4 times too short (the fit stayed at its start).
+    # The longest rows are added back exactly: the float32 step is the
+    # float64 least-squares step of the whole stacked system.
+    import lineax as lx
+    import optimistix as optx
+
+    rng = np.random.default_rng(1)
+    J = rng.normal(size=(2000, 7))
+    J[0] *= 1e6
+    J[1] *= 3e4
+    r = rng.normal(size=2000) * 1e-3
+    r[:2] = 0.5
+    y = jnp.zeros(7, jnp.float32)
+    descent = _solve.GramDampedNewtonDescent()
+    f_info = optx.FunctionInfo.ResidualJac(jnp.asarray(r, jnp.float32),
+                                           lx.MatrixLinearOperator(jnp.asarray(J, jnp.float32)))
+    state = descent.query(y, f_info, descent.init(y, f_info))
+    for step_size in (1e-2, 1e6):
+        dy, _ = descent.step(jnp.asarray(step_size, jnp.float32), state)
+        lam = 1 / step_size
+        rest = J[np.argsort(-np.sum(J * J, 1))[_solve.LONG_ROWS:]]
+        ridge = _solve.RIDGE * (np.trace(rest.T @ rest) + 7 * lam) / 7
+        A = np.vstack([J, np.sqrt(lam + ridge) * np.eye(7)])
+        ref = np.linalg.lstsq(A, -np.concatenate([r, np.zeros(7)]), rcond=None)[0]
+        np.testing.assert_allclose(np.asarray(dy), ref, rtol=0, atol=1e-3 * np.abs(ref).max())
 
 
 def test_float32_solvers_reach_the_float64_optimum():

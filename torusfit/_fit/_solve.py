@@ -77,6 +77,10 @@ COARSE = 8192
 # The ridge of the Levenberg-Marquardt normal equations, relative to their
 # mean diagonal (see GramDampedNewtonDescent): ~100 float32 epsilons.
 RIDGE = 1e-5
+# The Levenberg-Marquardt step keeps this many of the Jacobian's longest rows
+# out of its Gram matrix and adds them back exactly (see
+# GramDampedNewtonDescent).
+LONG_ROWS = 4
 # Huber's and Cauchy's tuning constants (95% efficiency at the normal).
 _TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
 
@@ -176,8 +180,10 @@ class NoiseFloorTrustRegion(optx.AbstractSearch):
 
 
 class _GramState(eqx.Module):
-    gram: jax.Array
-    grad: jax.Array
+    gram: jax.Array  # J^T J without the long rows
+    grad: jax.Array  # J^T r without them
+    long: jax.Array  # the long rows, (P, LONG_ROWS)
+    long_r: jax.Array  # their residuals
 
 
 class GramDampedNewtonDescent(optx.AbstractDescent):
@@ -197,18 +203,35 @@ class GramDampedNewtonDescent(optx.AbstractDescent):
     was at most 90 at the benchmark's solutions (all families), so the step
     is accurate to about 5e-4 in float32, and a solve's end point (``J^T r =
     0``) does not depend on how the steps are solved. (Householder QR of the
-    stacked system took about 40% of a step on the 640x480 scan.)"""
+    stacked system took about 40% of a step on the 640x480 scan.)
+
+    The ``LONG_ROWS`` longest rows of ``J`` (measurements) stay out of the
+    Gram matrix and its ridge and come back exactly, by the Woodbury
+    identity, as a rank-``LONG_ROWS`` update of the 7x7 solve. A ray within
+    rounding of tangency has depth derivatives of ~1 / sqrt of its
+    discriminant: on one benchmark scan a row a million times the others'
+    held all but 1e-7 of ``J^T J``, which float32 then no longer resolved,
+    and the ridge on that inflated diagonal made every step some 10^4 times
+    too short, so the solve stalled at its start. On the benchmark's fits
+    the longest row often held over half of the trace.
+    """
 
     def init(self, y, f_info_struct):
         p = y.shape[0]
-        return _GramState(jnp.zeros((p, p), y.dtype), jnp.zeros_like(y))
+        k = min(LONG_ROWS, f_info_struct.residual.shape[0])
+        return _GramState(jnp.zeros((p, p), y.dtype), jnp.zeros_like(y), jnp.zeros((p, k), y.dtype),
+                          jnp.zeros((k,), y.dtype))
 
     def query(self, y, f_info, state):
         del state
         p = y.shape[0]
         # The Jacobian's columns, (P, N), from the linearised residuals.
         cols = jax.vmap(f_info.jac.mv)(jnp.eye(p, dtype=y.dtype))
-        return _GramState(cols @ cols.T, cols @ f_info.residual)
+        r = f_info.residual
+        k = min(LONG_ROWS, r.shape[0])
+        _, top = jax.lax.top_k(jnp.sum(cols * cols, 0), k)
+        rest = cols.at[:, top].set(0)
+        return _GramState(rest @ rest.T, rest @ r, cols[:, top], r[top])
 
     def step(self, step_size, state):
         dtype = state.gram.dtype
@@ -216,9 +239,16 @@ class GramDampedNewtonDescent(optx.AbstractDescent):
         finite = step_size > jnp.finfo(dtype).eps
         damping = 1 / jnp.where(finite, step_size, 1)
         eye = jnp.eye(p, dtype=dtype)
-        G = state.gram + damping * eye
-        G = G + (RIDGE * jnp.trace(G) / p + jnp.finfo(dtype).tiny) * eye
-        dy = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(G), state.grad)
+        A = state.gram + damping * eye
+        A = A + (RIDGE * jnp.trace(A) / p + jnp.finfo(dtype).tiny) * eye
+        # (A + B B^T) dy = g + B r_B, with x = A^-1 g, W = A^-1 B and
+        # S = I + B^T W: dy = x + W S^-1 (r_B - B^T x).
+        A_f = jax.scipy.linalg.cho_factor(A)
+        B = state.long
+        x = jax.scipy.linalg.cho_solve(A_f, state.grad)
+        W = jax.scipy.linalg.cho_solve(A_f, B)
+        S = jnp.eye(B.shape[1], dtype=dtype) + B.T @ W
+        dy = x + W @ jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(S), state.long_r - B.T @ x)
         return jnp.where(finite, -dy, 0), optx.RESULTS.successful
 
 
