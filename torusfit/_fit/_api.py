@@ -603,14 +603,18 @@ def robust_noise_scale(d2) -> float:
         return math.nan
     # An evenly strided subset of a large image's: 1.0 against 5.4 ms on
     # 90k values (a 640x480 elbow's), the scale within 1%.
-    a = a[:: -(-a.size // NOISE_MAX_TRIPLES)]
+    # Sorted once: each step's median of the values below a cut is then
+    # read off the sorted prefix (as np.median of them would give it).
+    a = np.sort(a[:: -(-a.size // NOISE_MAX_TRIPLES)])
     unit = math.sqrt(6)  # the spread of z[i-1] - 2 z[i] + z[i+1] over sigma
     floor = float(np.quantile(a, NOISE_FLOOR))
     # |N(0, 1)|'s NOISE_QUANTILE quantile is Phi^-1((1 + q) / 2).
     s = float(np.quantile(a, NOISE_QUANTILE)) / (unit * NormalDist().inv_cdf(0.5 + NOISE_QUANTILE / 2))
     for _ in range(100):
         last = s
-        s = 1.4826 * float(np.median(a[a <= max(NOISE_CUT * unit * s, floor)])) / unit
+        m = int(np.searchsorted(a, max(NOISE_CUT * unit * s, floor), side="right"))
+        median = a[m // 2] if m % 2 else (a[m // 2 - 1] + a[m // 2]) / 2
+        s = 1.4826 * float(median) / unit
         if abs(s - last) <= 1e-3 * last:
             break
     return s if s > 0 else math.nan
