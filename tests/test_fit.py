@@ -512,6 +512,19 @@ def test_coarse_first_pass_reaches_the_full_data_answer():
     assert angle < tol * float(jnp.min(full.stderr[3:5])), angle
 
 
+def _damped_step_reference(J, r, step_size):
+    """Levenberg-Marquardt's step for trust region ``step_size``: the float64
+    least-squares solution of ``[J; sqrt(lambda + ridge) I] dy = -[r; 0]``
+    (NumPy's SVD-based lstsq), the ridge ``RIDGE`` of the mean diagonal of
+    ``J^T J + lambda I`` without the ``LONG_ROWS`` longest rows."""
+    p = J.shape[1]
+    lam = 1 / step_size
+    rest = J[np.argsort(-np.sum(J * J, 1))[_solve.LONG_ROWS:]]
+    ridge = _solve.RIDGE * (np.trace(rest.T @ rest) + p * lam) / p
+    A = np.vstack([J, np.sqrt(lam + ridge) * np.eye(p)])
+    return np.linalg.lstsq(A, -np.concatenate([r, np.zeros(p)]), rcond=None)[0]
+
+
 def test_damped_step_solves_the_stacked_least_squares_problem():
     # Levenberg-Marquardt's step from the Gram matrix formed at the accepted
     # point is the least-squares solution of [J; sqrt(lambda + ridge) I] dy =
@@ -528,11 +541,7 @@ def test_damped_step_solves_the_stacked_least_squares_problem():
     state = descent.query(y, f_info, descent.init(y, f_info))
     for step_size in (1e-4, 1.0, 1e4):
         dy, result = descent.step(jnp.asarray(step_size, jnp.float64), state)
-        lam = 1 / step_size
-        rest = J[np.argsort(-np.sum(J * J, 1))[_solve.LONG_ROWS:]]  # (the ridge leaves the longest rows out)
-        ridge = _solve.RIDGE * (np.trace(rest.T @ rest) + 7 * lam) / 7
-        A = np.vstack([J, np.sqrt(lam + ridge) * np.eye(7)])
-        ref = np.linalg.lstsq(A, -np.concatenate([r, np.zeros(7)]), rcond=None)[0]
+        ref = _damped_step_reference(J, r, step_size)
         assert result == optx.RESULTS.successful
         np.testing.assert_allclose(np.asarray(dy), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
     # A vanishing trust region is a vanishing step, not NaN.
@@ -563,11 +572,7 @@ def test_huge_jacobian_rows_do_not_stall_the_float32_step():
     state = descent.query(y, f_info, descent.init(y, f_info))
     for step_size in (1e-2, 1e6):
         dy, _ = descent.step(jnp.asarray(step_size, jnp.float32), state)
-        lam = 1 / step_size
-        rest = J[np.argsort(-np.sum(J * J, 1))[_solve.LONG_ROWS:]]
-        ridge = _solve.RIDGE * (np.trace(rest.T @ rest) + 7 * lam) / 7
-        A = np.vstack([J, np.sqrt(lam + ridge) * np.eye(7)])
-        ref = np.linalg.lstsq(A, -np.concatenate([r, np.zeros(7)]), rcond=None)[0]
+        ref = _damped_step_reference(J, r, step_size)
         np.testing.assert_allclose(np.asarray(dy), ref, rtol=0, atol=1e-3 * np.abs(ref).max())
 
 
