@@ -52,6 +52,7 @@ MIN_AGREE = 0.6
 N_SIGMA = 3.5
 N_HYPOTHESES = 64
 N_SAMPLE = 4096
+SCORE_BLOCK = 512  # sample points per block of the hypotheses' scoring
 N_BINS = 8  # range bins of the tolerance
 NEIGHBOUR_PASSES = 3  # of the rule that a pixel 5 of whose 8 neighbours are on the plane is on it
 
@@ -77,14 +78,20 @@ class _Tolerance:
         n_bins = 1 if ranges is None else int(np.clip(d.size // 200, 1, N_BINS))
         if n_bins == 1:
             return
-        edges = np.quantile(ranges, np.linspace(0, 1, n_bins + 1))
-        which = np.clip(np.searchsorted(edges, ranges, side="right") - 1, 0, n_bins - 1)
+        # In range order each bin is one run of the points: its median range
+        # is read off the sorted ranges (as np.median gives it), and only
+        # the residuals' medians are computed.
+        order = np.argsort(ranges, kind="stable")
+        r_sorted, d_sorted = ranges[order], d[order]
+        edges = np.quantile(r_sorted, np.linspace(0, 1, n_bins + 1))
+        which = np.clip(np.searchsorted(edges, r_sorted, side="right") - 1, 0, n_bins - 1)
+        bounds = np.searchsorted(which, np.arange(n_bins + 1))
         centres, sig = [], []
-        for b in range(n_bins):
-            sel = which == b
-            if np.sum(sel) >= 20:
-                centres.append(float(np.median(ranges[sel])))
-                sig.append(max(N_SIGMA * 1.4826 * float(np.median(d[sel])), floor))
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            if hi - lo >= 20:
+                mid = (lo + hi) // 2
+                centres.append(float(r_sorted[mid] if (hi - lo) % 2 else (r_sorted[mid - 1] + r_sorted[mid]) / 2))
+                sig.append(max(N_SIGMA * 1.4826 * float(np.median(d_sorted[lo:hi])), floor))
         if len(centres) >= 2:
             self.at, self.value = np.array(centres), np.array(sig)
 
@@ -115,9 +122,15 @@ def _best_plane(P, N, has_n, ranges, rng):
     # A loose first tolerance: 2% of the sample's RMS spread.
     spread = math.sqrt(np.mean(np.sum((P - P.mean(0)) ** 2, -1)))
     tau = 0.02 * spread
-    dist = np.abs(P @ n_h.T - c_h)
-    agree = np.where(has_n[:, None], np.abs(N @ n_h.T) >= cos_max, True)
-    k = int(np.argmax(np.sum((dist <= tau) & agree, 0)))
+    # Each hypothesis's consensus, counted over blocks of SCORE_BLOCK points:
+    # the (points, hypotheses) matrices of a whole 2,048-point sample (1 MB
+    # each in float64) fall out of the cache, and took 4-5x as long.
+    votes = np.zeros(n_h.shape[0], np.intp)
+    for s in range(0, P.shape[0], SCORE_BLOCK):
+        b = slice(s, s + SCORE_BLOCK)
+        agree = (np.abs(P[b] @ n_h.T - c_h) <= tau) & ((np.abs(N[b] @ n_h.T) >= cos_max) | ~has_n[b, None])
+        votes += np.count_nonzero(agree, 0)
+    k = int(np.argmax(votes))
     n, c = n_h[k], c_h[k]
     for _ in range(2):
         w = _consensus(P, N, has_n, n, c, tau, cos_max)
