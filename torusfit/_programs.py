@@ -494,10 +494,12 @@ def stored_jit(name: str, static_argnames: tuple[str, ...] = (), compiler_option
 
 
 # XLA's CPU fusion emitters (its MLIR code generator) make faster loops for
-# the intersector, but programs made of many small reductions and 3x3
-# solves (the automatic start, the normals) compile 1.3-1.5x faster with the
-# older emitter and run as fast (measured on 160x120 and 640x480 scans: the
-# start's compilation 14-18 s -> 10-13 s, the normals' 2.3-3.6 s -> 1.9-2.1 s).
+# the intersector, but a program made of many small reductions and 3x3
+# solves (the automatic start) compiles 1.3-1.5x faster with the older
+# emitter and runs as fast or faster (measured on 160x120 and 640x480 scans:
+# the start's compilation 14-18 s -> 10-13 s; at stop 39 its warm calls 10.8
+# against 13.7 ms). The normals at a sample of pixels, which once used it
+# too, run 1.28x faster with the fusion emitters (stop 39).
 # The option is part of the program's compilation-cache key. Traced inside
 # another jit, these programs compile with that jit's options.
 FEW_LOOPS = {"xla_cpu_use_fusion_emitters": False}

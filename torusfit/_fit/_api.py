@@ -20,7 +20,7 @@ import numpy as np
 from .._intersect import _bucket as _ray_bucket
 from .._sharding import padded_size, ray_mesh, shard_rays
 from .._threads import map_in_threads
-from .._programs import FEW_LOOPS, stored_jit
+from .._programs import stored_jit
 from .._torus import Torus
 from ._init import initial_guess
 from ._normals import normals_at_pixels, normals_from_depth, normals_from_points
@@ -338,7 +338,10 @@ def _cloud_sample(points, valid, normals=None):
     return sample, sampled, nrm.astype(points.dtype), np.asarray(has_normal) & first
 
 
-_normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orient"), FEW_LOOPS)(normals_at_pixels)
+# (With XLA's fusion emitters, unlike the start: the older emitter
+# (FEW_LOOPS) compiled this program in 1.50-1.57 s against 1.66 s, but it
+# ran 1.28x as long, 3.0 against 2.35 ms at 2,048 pixels.)
+_normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orient"))(normals_at_pixels)
 
 
 def _bucket(n: int) -> int:
