@@ -34,7 +34,7 @@ def _errors(result, truth):
     )
 
 
-# Tests fitting 80x60 float32 scans padded to fit()'s 4096-ray program run on
+# Tests fitting 80x60 float32 scans padded to fit()'s 3072-ray program run on
 # one xdist worker, which compiles that program once (pyproject: loadgroup).
 SHARED_F32 = pytest.mark.xdist_group("float32-80x60")
 
@@ -124,7 +124,7 @@ def test_not_a_torus_is_not_a_confident_fit():
     t = (0.0 - o[..., 2]) / d[..., 2]
     rng = np.random.default_rng(0)
     depth = (np.asarray(t) + 0.001 * rng.normal(size=t.shape)).astype(np.float32)
-    depth[:10] = np.nan  # 4000 returns: the 4096-ray program of the test above
+    depth[:22] = np.nan  # 3040 returns: the 3072-ray program of the tests above and below
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = torusfit.fit(o, d, depth)
@@ -172,7 +172,7 @@ def test_a_start_that_does_not_explain_the_data_is_replaced(monkeypatch, restart
     assert err["center"] < 0.01 and err["axis_deg"] < 1 and err["R"] < 0.02 and err["r1"] < 0.03, err
 
 
-# Elliptical float32 fits at 120x90 (padded to 4096 rays), which compile once
+# Elliptical float32 fits at 120x90 (padded to 1536 rays), which compile once
 # on one xdist worker; test_planes' flat-top test is in this group too.
 ELLIPTICAL_120x90 = pytest.mark.xdist_group("float32-elliptical-120x90")
 
@@ -438,14 +438,16 @@ def test_covariance_covers_the_truth():
 def test_compiled_sizes_cover_the_rays_with_little_padding():
     from torusfit._fit._api import _bucket
 
-    sizes = [_bucket(n) for n in range(1, 70_000, 37)]
-    assert all(b >= max(n, 1024) for n, b in zip(range(1, 70_000, 37), sizes))
-    assert all(b <= 2 * max(n, 512) for n, b in zip(range(1, 70_000, 37), sizes))
+    counts = range(1, 70_000, 37)
+    sizes = [_bucket(n) for n in counts]
+    assert all(b >= max(n, 512) for n, b in zip(counts, sizes))
     assert sizes == sorted(sizes)  # a larger scan never gets a smaller program
-    waste = [(b - n) / b for n, b in zip(range(1, 70_000, 37), sizes) if n > 8192]
-    assert max(waste) <= 0.2
-    # Few distinct compilations: the intersector's sixteen classes up to 65,536 rays, one above.
-    assert len(set(sizes)) <= 17
+    # At most a third of a program's work is padding (a fifth above 8,192).
+    assert all(3 * (b - n) <= b for n, b in zip(counts, sizes) if n > 384)
+    assert all(5 * (b - n) <= b for n, b in zip(counts, sizes) if n > 8192)
+    # Few distinct compilations: nine classes up to 8,192, the intersector's
+    # twelve from there to 65,536, one above.
+    assert len(set(sizes)) <= 22
 
 
 @SHARED_F32
@@ -486,7 +488,7 @@ def test_coarse_first_pass_reaches_the_full_data_answer():
     start = Torus(jnp.asarray(tr.center, jnp.float32) + 0.01 * float(tr.R), jnp.asarray(tr.axis, jnp.float32),
                   1.03 * float(tr.R), 0.97 * float(tr.r1), 0.97 * float(tr.r1))
     start = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), start)
-    # The full-data fit as fit() runs it (padded to 4096 rays and masked: the
+    # The full-data fit as fit() runs it (padded to 3072 rays and masked: the
     # program of the tests above); the coarse-first one on the valid rays
     # alone (padding would thin its strided subset).
     from torusfit._fit._api import _run_core

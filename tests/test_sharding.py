@@ -25,7 +25,7 @@ pytestmark = pytest.mark.xdist_group("two-devices")
 # so that both fit the same float32 values), from a given start (the automatic
 # start does not split the rays). The one-device fit runs in the test process,
 # where it loads that module's core from the session's program store (the
-# same 4,096-ray program) instead of compiling it once more.
+# same 3,072-ray program) instead of compiling it once more.
 def _fit_inputs():
     import data_synth
 

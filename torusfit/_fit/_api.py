@@ -346,15 +346,21 @@ _normals_at_pixels = stored_jit("normals_at_pixels", ("radius", "n_irls", "orien
 
 def _bucket(n: int) -> int:
     """The padded number of measurements the core is compiled for, so that
-    scans of similar sizes share one compilation: the intersector's size
-    classes (:func:`torusfit._intersect._bucket`: powers of two from 1024
-    up to 8192, above that a multiple of a quarter of the power of two
-    below, 20480 for 19200 rays), so padding wastes at most a quarter of
-    the work rather than half. A solver step costs about its padded size:
-    0.5-0.9 ms at 1024, 1.2-1.5 at 2048, 2-3 at 4096 (scans of 1,025-2,048
-    returns fitted in 0.76x the time on 2048 rays as on 4096: a third of
-    the benchmark's 160x120 scans)."""
-    return _ray_bucket(n)
+    scans of similar sizes share one compilation: up to 8,192 the powers of
+    two and three quarters of them from 512 (512, 768, 1024, 1536, ...,
+    6144, 8192), so padding wastes at most a third of the work rather than
+    half; above that the intersector's classes
+    (:func:`torusfit._intersect._bucket`: a multiple of a quarter of the
+    power of two below, 20480 for 19200 rays). A solver step costs about
+    its padded size: fits of scans of 1,025-1,536, 2,049-3,072 and
+    4,097-6,144 returns took 0.86, 0.88 and 0.86 times as long as on the
+    next power of two, those of at most 768 returns 0.82 times as long as
+    on 1,024 (20 benchmark scans each, alternated: the same steps and
+    fits)."""
+    if n > 8192:
+        return _ray_bucket(n)
+    power = max(512, 1 << (n - 1).bit_length())
+    return 3 * power // 4 if power > 512 and 4 * n <= 3 * power else power
 
 
 def _prepare_core(data, valid, key, loss_scale, devices, **static):
