@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from torusfit import Torus
-from torusfit._programs import StoredProgram, store_dir
+from torusfit._programs import StoredProgram, programs_made, store_dir
 
 
 def _model(torus, x, key, *, power):
@@ -141,6 +141,19 @@ def test_compilations_are_logged_and_reads_are_not(cache_dir, caplog):
     assert not [r for r in caplog.records if r.name == "torusfit"]
 
 
+def test_programs_made_counts_the_programs_read_or_compiled(cache_dir):
+    """programs_made() grows by one for each program a call reads or
+    compiles, and not for calls that find theirs made (the benchmark retimes
+    a warm call during which it grew)."""
+    made = programs_made()
+    program = StoredProgram(_model, "model", ("power",))
+    program(*_args(), power=2)  # compiled
+    program(*_args(), power=2)  # made already
+    assert programs_made() == made + 1
+    StoredProgram(_model, "model", ("power",))(*_args(), power=2)  # read, as a new process would
+    assert programs_made() == made + 2
+
+
 def test_traced_calls_and_broken_files_fall_back_to_jit(cache_dir):
     prog = StoredProgram(_model, "model", ("power",))
     torus, x, key = _args()
@@ -238,7 +251,7 @@ def test_threads_calling_a_program_first_at_once_make_it_once(cache_dir):
 _LINALG_SCRIPT = """
 import sys
 import jax, jax.numpy as jnp, numpy as np
-from torusfit._programs import StoredProgram, store_dir
+from torusfit._programs import StoredProgram, programs_made, store_dir
 
 def solve(x):
     q, r = jnp.linalg.qr(x)

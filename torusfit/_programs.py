@@ -69,6 +69,8 @@ _UNWRITABLE: set[Path] = set()
 # most of its ~30 s there): ``logging.getLogger("torusfit").setLevel(logging.INFO)``
 # with a handler shows them.
 _log = logging.getLogger("torusfit")
+# Programs this process has read from the store or compiled (programs_made).
+_MADE = [0]
 # The store is trimmed to this size (a fit's programs for one input size
 # take about 10-40 MB).
 MAX_BYTES = 2 << 30
@@ -377,6 +379,7 @@ class StoredProgram:
                     directory, key, tree, key_flags, impls, specs, static)
                 if program is not None:
                     self._loaded[key] = program
+                    _MADE[0] += 1
             return program
 
     def _path(self, directory: Path, key: str) -> Path:
@@ -476,6 +479,13 @@ class TunedJit:
 
     def __getattr__(self, attr):
         return getattr(self._tuned, attr)
+
+
+def programs_made() -> int:
+    """How many stored programs this process has read or compiled so far: a
+    call during which it grows paid for making one (a benchmark's warm
+    timing retimes such a call)."""
+    return _MADE[0]
 
 
 def tuned_jit(fun=None, compiler_options: dict | None = None, **jit_kwargs):

@@ -97,6 +97,7 @@ import jax
 import jax.numpy as jnp
 import torusfit
 from torusfit._fit._params import from_report, report_vector, tangent_basis
+from torusfit._programs import programs_made
 from torusfit._threads import cores
 
 RES = (160, 120)
@@ -398,20 +399,42 @@ def success(e: dict, tol: dict | None = None) -> bool:
 
 
 _warm: set = set()
+_compiles = [0]
+
+
+def _count_compile(event: str, duration: float, **kwargs) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        _compiles[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_compile)
+
+
+def _programs_made() -> int:
+    """XLA compilations and torusfit's stored programs read or compiled so far."""
+    return _compiles[0] + programs_made()
 
 
 def _timed(key, call):
-    """``call()`` and its wall time; a configuration's first call runs once untimed."""
+    """``call()`` and its wall time, warm: a configuration's first call runs
+    once untimed, and a call during which a program was compiled or read
+    from the store (a scan whose fit needed a size class or a retry that the
+    configuration's first call did not) is timed again."""
     if key not in _warm:
         try:
             call()
         except ValueError:
             pass
         _warm.add(key)
-    t0 = time.perf_counter()
-    out = call()
-    jax.block_until_ready(out)
-    return out, time.perf_counter() - t0
+    for _ in range(3):
+        made = _programs_made()
+        t0 = time.perf_counter()
+        out = call()
+        jax.block_until_ready(out)
+        seconds = time.perf_counter() - t0
+        if _programs_made() == made:
+            break
+    return out, seconds
 
 
 def _n_valid_depth(depth) -> int:
@@ -1014,7 +1037,7 @@ def main(argv=None) -> int:
           "J^T W J and its inverse in float64 NumPy with scaled columns")
     print(f"- {n} scans per family at {RES[0]} x {RES[1]}, from seed {args.seed} past each "
           f"family's offset; warm: each compiled configuration's "
-          "first fit untimed; errors are medians; success tolerances widened to 3 CRB sigma "
+          "first fit untimed, a fit that compiled or read a program timed again; errors are medians; success tolerances widened to 3 CRB sigma "
           "where larger (count in 'widened')")
     print(f"- peers: scipy {'on' if peers else 'off'}; CGAL: "
           f"{'on (circular-section families)' if not cgal_reason else cgal_reason}\n", flush=True)
