@@ -251,7 +251,7 @@ def test_threads_calling_a_program_first_at_once_make_it_once(cache_dir):
 _LINALG_SCRIPT = """
 import sys
 import jax, jax.numpy as jnp, numpy as np
-from torusfit._programs import StoredProgram, programs_made, store_dir
+from torusfit._programs import StoredProgram, store_dir
 
 def solve(x):
     q, r = jnp.linalg.qr(x)
