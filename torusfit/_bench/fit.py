@@ -1036,9 +1036,9 @@ def main(argv=None) -> int:
     print("- Cramer-Rao bound: J = jax.jacfwd of intersect(...).t at the truth in float32; "
           "J^T W J and its inverse in float64 NumPy with scaled columns")
     print(f"- {n} scans per family at {RES[0]} x {RES[1]}, from seed {args.seed} past each "
-          f"family's offset; warm: each compiled configuration's "
-          "first fit untimed, a fit that compiled or read a program timed again; errors are medians; success tolerances widened to 3 CRB sigma "
-          "where larger (count in 'widened')")
+          f"family's offset; warm: each compiled configuration's first fit untimed, "
+          "a fit that compiled or read a program timed again; errors are medians; "
+          "success tolerances widened to 3 CRB sigma where larger (count in 'widened')")
     print(f"- peers: scipy {'on' if peers else 'off'}; CGAL: "
           f"{'on (circular-section families)' if not cgal_reason else cgal_reason}\n", flush=True)
 
