@@ -294,6 +294,35 @@ def test_jaxopt_backend_agrees_with_optimistix():
     np.testing.assert_allclose(np.asarray(a.stderr), np.asarray(b.stderr), rtol=1e-6)
 
 
+@pytest.mark.parametrize("solver", ["levenberg-marquardt", "gauss-newton"])
+def test_a_solve_returns_the_residuals_and_jacobian_at_its_solution(solver):
+    # The uncertainty, the inliers and the next pass's masks read the raw
+    # residuals and Jacobian a solve returns: they must be those at the
+    # parameters it returns, not at the point before its last step
+    # (optimistix's own auxiliary output lags by one accepted step).
+    # Float64 and plain least squares from a start off the optimum, so the
+    # last steps are small but not zero; point residuals keep it cheap.
+    from torusfit._fit import _params
+    from torusfit._fit._residuals import point_residuals
+    from torusfit._intersect import _components
+
+    o, d, t, truth = _small_problem(jnp.float64)
+    points = o + t[:, None] * d
+    start = Torus(truth.center + 0.01, truth.axis + jnp.array([0.02, 0, 0]), truth.R * 1.03,
+                  truth.r1 * 0.97, truth.r1 * 0.97)
+    valid = jnp.ones(t.shape, bool)
+    data = (_components(points),)
+    resid = functools.partial(point_residuals, circular=True)
+    theta0 = _params.to_theta(start, False)
+    theta, status, steps, (J, r) = _solve._solve(
+        theta0, start.axis, data, valid, valid, jnp.asarray(1.0), jnp.asarray(1.0), kind="points",
+        elliptical=False, loss="linear", solver=solver, backend="optimistix", max_steps=100)
+    assert int(status) == 0 and int(steps) > 2
+    at = lambda th: resid(_params.from_theta(th, start.axis, False), *data, valid)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(r), np.asarray(at(theta)), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(J), np.asarray(jax.jacfwd(at)(theta)), rtol=0, atol=1e-11)
+
+
 def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
     # Noisy depths: at a noisy optimum the residuals are not zero, so the
     # implicit adjoint's second derivatives of the intersector (and the

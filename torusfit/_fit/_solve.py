@@ -427,8 +427,10 @@ def _solve(theta0, axis0, data, valid, mask, delta, extent, evaluate=False, *, k
         fn, _solver(solver, dtype, settle_accepted), u0, args, has_aux=True, max_steps=max_steps, throw=False
     )
     # The raw residuals and their Jacobian in theta at the solution (the
-    # last accepted step's evaluation).
-    J, r = sol.aux
+    # last accepted step's evaluation), from the solver's final state:
+    # ``sol.aux`` is what the last step returned, which after an accepted
+    # step is still the evaluation at the point before it.
+    J, r = sol.state.aux
     J = (J / S).astype(r.dtype)
     return (theta0 + S * sol.value).astype(dtype), sol.result._value, sol.stats["num_steps"], (J, r)
 
