@@ -69,8 +69,10 @@ _UNWRITABLE: set[Path] = set()
 # most of its ~30 s there): ``logging.getLogger("torusfit").setLevel(logging.INFO)``
 # with a handler shows them.
 _log = logging.getLogger("torusfit")
-# Programs this process has read from the store or compiled (programs_made).
+# Programs this process has read from the store or compiled (programs_made),
+# counted under a lock of its own: programs are made in several threads.
 _MADE = [0]
+_MADE_LOCK = threading.Lock()
 # The store is trimmed to this size (a fit's programs for one input size
 # take about 10-40 MB).
 MAX_BYTES = 2 << 30
@@ -379,7 +381,8 @@ class StoredProgram:
                     directory, key, tree, key_flags, impls, specs, static)
                 if program is not None:
                     self._loaded[key] = program
-                    _MADE[0] += 1
+                    with _MADE_LOCK:
+                        _MADE[0] += 1
             return program
 
     def _path(self, directory: Path, key: str) -> Path:
