@@ -867,6 +867,27 @@ def test_a_wrong_fit_that_takes_the_outliers_as_inliers_does_not_explain_the_dat
         assert _mismatched(fit, depth) == flagged, (ratio, MISMATCH_RATIO)
 
 
+def test_the_depth_noise_caps_a_starts_inflated_noise_scale(monkeypatch):
+    # The benchmark's full pipe elbow 81007 (Kinect noise, flying pixels, a
+    # fifth of the 2,019 returns outliers): its automatic start (r1 5% off)
+    # has residuals with a MAD of 0.0051 where the depth noise between
+    # neighbouring pixels is 0.0030, and a fit whose robust loss takes its
+    # scale from that MAD lets the outliers pull the tube 31% too fat. With
+    # the noise cap the fit lands within the benchmark's tolerances; with the
+    # noise unknown (NaN: as for flat rays) the same fit is the fat tube.
+    from torusfit._fit import _api
+
+    case = make_case("full pipe elbow", 81007)
+    truth = case.scan.truth
+    noise = _api.depth_noise(case.scan.depth, np.isfinite(case.scan.depth))
+    assert 0.0025 < noise < 0.0040
+    err = _errors(torusfit.fit_scan(case.scan), truth)
+    assert err["center"] < 0.01 and err["R"] < 0.02 and err["r1"] < 0.03, err
+    monkeypatch.setattr(_api, "depth_noise", lambda depth, mask: math.nan)
+    uncapped = _errors(torusfit.fit_scan(case.scan), truth)
+    assert uncapped["r1"] > 0.2, uncapped
+
+
 def test_speckles_are_the_returns_off_their_neighbours_lines():
     # A tilted, curved surface (its depth changes by 30 noise sigmas a
     # pixel, so only the pairs' midpoints follow it), a line of returns one

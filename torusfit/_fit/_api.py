@@ -363,7 +363,7 @@ def _bucket(n: int) -> int:
     return 3 * power // 4 if power > 512 and 4 * n <= 3 * power else power
 
 
-def _prepare_core(data, valid, key, loss_scale, devices, **static):
+def _prepare_core(data, valid, key, loss_scale, devices, noise=math.nan, **static):
     """Start making :func:`fit_core`'s program for these measurements (as
     :func:`_run_core` will call it, from any full start) in a thread of its
     own, so that its compilation overlaps the start's: a new process with an
@@ -376,7 +376,7 @@ def _prepare_core(data, valid, key, loss_scale, devices, **static):
     m = _bucket(int(np.count_nonzero(valid)))
     specs = tuple(jax.ShapeDtypeStruct((m,) + np.shape(x)[1:], np.asarray(x).dtype) for x in data)
     return fit_core.ready(specs, jax.ShapeDtypeStruct((m,), np.dtype(bool)), _any_start(np.dtype(data[2].dtype)),
-                          key, loss_scale, background=True, **static)
+                          key, loss_scale, jax.ShapeDtypeStruct((), np.dtype(data[2].dtype)), background=True, **static)
 
 
 @functools.cache
@@ -387,10 +387,11 @@ def _any_start(dtype) -> Torus:
     return jax.tree.map(lambda x: jnp.asarray(x, dtype), Torus(np.zeros(3), np.array([0.0, 0.0, 1.0]), 1.0, 0.25, 0.25))
 
 
-def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResult:
+def _run_core(data, valid, start, key, loss_scale, devices, noise=math.nan, **static) -> FitResult:
     """:func:`fit_core` on the valid measurements only, gathered and padded
     to :func:`_bucket` (padding masked out) and split over ``devices``' mesh;
-    the inliers come back in the input's (flat) shape."""
+    the inliers come back in the input's (flat) shape. ``noise`` is
+    fit_core's (NaN: none known, as for flat rays and points)."""
     valid = np.asarray(valid)
     idx = np.flatnonzero(valid)
     mesh = ray_mesh(devices)
@@ -398,7 +399,7 @@ def _run_core(data, valid, start, key, loss_scale, devices, **static) -> FitResu
     take = np.concatenate([idx, np.full(m - idx.size, idx[-1])])
     data = tuple(shard_rays(np.asarray(x)[take], mesh) for x in data)
     mask = shard_rays(np.arange(m) < idx.size, mesh)
-    result = fit_core(data, mask, start, key, loss_scale, **static)
+    result = fit_core(data, mask, start, key, loss_scale, jnp.asarray(noise, data[-1].dtype), **static)
     inliers = np.zeros(valid.shape, bool)
     inliers[idx] = np.asarray(result.inliers)[: idx.size]
     return eqx.tree_at(lambda r: r.inliers, result, jnp.asarray(inliers))
@@ -835,8 +836,11 @@ def fit(
             sample, sampled, normals, nvalid = draw(valid)
     flat = (o.reshape(-1, 3), d.reshape(-1, 3), depth.reshape(-1))
     fit_valid = fitted(valid)
+    # The depth noise between neighbouring pixels caps the fit's noise scale
+    # (fit_core's ``noise``: a start's own error inflates its residuals').
+    noise = depth_noise(depth, fit_valid) if depth.ndim >= 2 else math.nan
     run = functools.partial(
-        _run_core, flat, fit_valid.reshape(-1), key=k_fit, loss_scale=loss_scale, devices=devices,
+        _run_core, flat, fit_valid.reshape(-1), key=k_fit, loss_scale=loss_scale, devices=devices, noise=noise,
         kind="depth", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
     if init is None:  # the core's program is made while the start is found (where not made yet)

@@ -3,7 +3,8 @@
 Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
 
 1. A robust solve from the start, with the noise scale from the start's
-   residuals (MAD).
+   residuals (MAD), at most the depth noise seen between neighbouring
+   pixels where the caller gives it (``noise``; so in every pass).
 2. The same solve again, with the axis basis re-centred at that solution,
    without the gross outliers of that solution (beyond ``REJECT`` robust
    standard deviations) and the scale re-estimated from the rest.
@@ -81,6 +82,23 @@ RIDGE = 1e-5
 # out of its Gram matrix and adds them back exactly (see
 # GramDampedNewtonDescent).
 LONG_ROWS = 4
+# The noise cap (``noise`` of fit_core): the MAD of the
+# residuals at a pass's start holds the start's own error as well as the
+# noise, and the wider loss it gives lets the outliers pull the fit. On a
+# full pipe elbow (Kinect noise, a fifth of the returns outliers) a start
+# with r1 5% off had a MAD of 0.0051 where the noise is 0.0035 (the
+# truth-started fit's), and the first pass walked 36 steps to a tube 31%
+# too fat, where the later passes (MAD 0.0050 there) stayed; capped at the
+# depth noise between neighbouring pixels (0.0030: the second differences
+# see some of the surface's curvature, so it errs high on smooth surfaces),
+# it ends 2% off. Over 200 benchmark scans of each Kinect family (fresh
+# seeds) the cap in every pass took the full elbows from 192 to 197
+# successes and the segments from 188 to 190 (on 100 of each: in pass 1
+# alone 99 and 94, against 98 and 94 uncapped and 99 and 95 capped in
+# every pass; at 0.8 and 1.25 times the noise 98 and 93, 99 and 93); on
+# the five Gaussian families (their noise estimate above their MAD) it
+# changed no success in 200.
+
 # Huber's and Cauchy's tuning constants (95% efficiency at the normal).
 _TUNING = {"huber": 1.345, "cauchy": 2.385, "linear": 1.0}
 
@@ -520,6 +538,7 @@ def fit_core(
     init: Torus,
     key,
     loss_scale=None,
+    noise=None,
     *,
     kind: str = "depth",
     model: str = "circular",
@@ -541,6 +560,12 @@ def fit_core(
         loss_scale: where the robust loss turns from quadratic to robust, in
             residual units, in every pass; ``None`` estimates it (MAD of the
             residuals) and adds the polish (stage 3).
+        noise: the measurements' noise, independent of any model (for
+            images, ``torusfit._fit._api.depth_noise`` of the returns
+            fitted, as :func:`torusfit.fit` passes), or ``None``: each
+            pass's robust standard deviation is then at most this (the
+            module's note on the noise cap). A NaN or non-positive value caps
+            nothing. Ignored with a given ``loss_scale``.
         kind, model, loss, solver, backend, max_steps: as :func:`torusfit.fit`.
         coarse: with more than this many measurements every pass but the
             last runs on this many of them, evenly strided (coarse to fine);
@@ -571,7 +596,14 @@ def fit_core(
     def scale_of(torus, r, mask, tuning=_TUNING[loss]):
         if loss_scale is not None:
             return jnp.asarray(loss_scale, dtype)
-        return tuning * robust_sigma(torus, r, mask)
+        sigma = robust_sigma(torus, r, mask)
+        if noise is not None:
+            # At most the measurements' own noise (the noise cap; a NaN or
+            # non-positive ``noise`` caps nothing), never below robust_sigma's floor.
+            given = jnp.asarray(noise, sigma.dtype)
+            cap = jnp.maximum(given, 1e-7 * (torus.R + torus.r1))
+            sigma = jnp.where((given > 0) & (cap < sigma), cap, sigma)
+        return tuning * sigma
 
     solve = functools.partial(
         _solve, kind=kind, elliptical=elliptical, loss=loss, solver=solver, backend=backend,
