@@ -82,16 +82,16 @@ RIDGE = 1e-5
 # out of its Gram matrix and adds them back exactly (see
 # GramDampedNewtonDescent).
 LONG_ROWS = 4
-# The noise cap (``noise`` of fit_core): the MAD of the
-# residuals at a pass's start holds the start's own error as well as the
-# noise, and the wider loss it gives lets the outliers pull the fit. On a
-# full pipe elbow (Kinect noise, a fifth of the returns outliers) a start
-# with r1 5% off had a MAD of 0.0051 where the noise is 0.0035 (the
-# truth-started fit's), and the first pass walked 36 steps to a tube 31%
-# too fat, where the later passes (MAD 0.0050 there) stayed; capped at the
-# depth noise between neighbouring pixels (0.0030: the second differences
-# see some of the surface's curvature, so it errs high on smooth surfaces),
-# it ends 2% off. Over 200 benchmark scans of each Kinect family (fresh
+# The noise cap (``noise`` of fit_core): the MAD of the residuals at a
+# pass's start holds the start's own error as well as the noise, and the
+# wider loss it gives lets the outliers pull the fit. On a full pipe elbow
+# (Kinect noise, a fifth of the returns outliers) a start with r1 5% off
+# had a MAD of 0.0051 where the noise is 0.0035 (the truth-started fit's),
+# and the first pass walked 36 steps to a tube 31% too fat, where the later
+# passes (MAD 0.0050 there) stayed; capped at the depth noise between
+# neighbouring pixels (0.0030; the second differences also see the
+# surface's curvature, so the estimate errs high on smooth surfaces) it
+# ends 2% off. Over 200 benchmark scans of each Kinect family (fresh
 # seeds) the cap in every pass took the full elbows from 192 to 197
 # successes and the segments from 188 to 190 (on 100 of each: in pass 1
 # alone 99 and 94, against 98 and 94 uncapped and 99 and 95 capped in
@@ -560,12 +560,13 @@ def fit_core(
         loss_scale: where the robust loss turns from quadratic to robust, in
             residual units, in every pass; ``None`` estimates it (MAD of the
             residuals) and adds the polish (stage 3).
-        noise: the measurements' noise, independent of any model (for
-            images, ``torusfit._fit._api.depth_noise`` of the returns
-            fitted, as :func:`torusfit.fit` passes), or ``None``: each
-            pass's robust standard deviation is then at most this (the
-            module's note on the noise cap). A NaN or non-positive value caps
-            nothing. Ignored with a given ``loss_scale``.
+        noise: the measurements' noise, estimated independently of any
+            model (for images, ``torusfit._fit._api.depth_noise`` of the
+            returns fitted, which :func:`torusfit.fit` passes), or ``None``.
+            Each pass's robust standard deviation is at most this (the
+            module's note on the noise cap); ``None``, a NaN or a
+            non-positive value caps nothing. Ignored with a given
+            ``loss_scale``.
         kind, model, loss, solver, backend, max_steps: as :func:`torusfit.fit`.
         coarse: with more than this many measurements every pass but the
             last runs on this many of them, evenly strided (coarse to fine);
