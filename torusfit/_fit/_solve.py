@@ -3,8 +3,9 @@
 Stages (all inside one ``jit``, fixed shapes, ``vmap``-able over scans):
 
 1. A robust solve from the start, with the noise scale from the start's
-   residuals (MAD), at most the depth noise seen between neighbouring
-   pixels where the caller gives it (``noise``; so in every pass).
+   residuals (MAD). In this and every later pass that scale is at most the
+   measurements' noise where the caller gives it (``noise``: the depth
+   noise seen between neighbouring pixels).
 2. The same solve again, with the axis basis re-centred at that solution,
    without the gross outliers of that solution (beyond ``REJECT`` robust
    standard deviations) and the scale re-estimated from the rest.
