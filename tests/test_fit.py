@@ -240,6 +240,9 @@ def test_bad_input_raises_before_tracing():
     with pytest.raises(ValueError, match="coarse"):
         torusfit.fit_core((jnp.zeros((60, 3)), jnp.ones((60, 3)), jnp.ones(60)), jnp.ones(60, bool),
                           Torus.circular([0.0, 0, 0], [0, 0, 1.0], 1.0, 0.2), jax.random.key(0), coarse=0)
+    with pytest.raises(ValueError, match="noise must be a scalar"):
+        torusfit.fit_core((jnp.zeros((60, 3)), jnp.ones((60, 3)), jnp.ones(60)), jnp.ones(60, bool),
+                          Torus.circular([0.0, 0, 0], [0, 0, 1.0], 1.0, 0.2), jax.random.key(0), noise=jnp.ones(3))
 
 
 def test_an_int_key_is_a_seed():

@@ -370,7 +370,9 @@ def _prepare_core(data, valid, key, loss_scale, devices, noise=math.nan, **stati
     empty program store then waits for the longer of the two, not for their
     sum (a 640x480 elbow: 27.7-28.3 s against 29.6-30.2 s; XLA's compiler
     already keeps about 1.3 of two cores busy). Only on one device with the
-    program store on (else the call compiles it as before)."""
+    program store on (else the call compiles it as before). ``noise`` is
+    taken for :func:`_run_core`'s signature; only its dtype (the depth's)
+    matters here."""
     if ray_mesh(devices) is not None:
         return None
     m = _bucket(int(np.count_nonzero(valid)))

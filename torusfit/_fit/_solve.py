@@ -580,6 +580,8 @@ def fit_core(
     """
     if not (isinstance(coarse, int) and coarse > 0):
         raise ValueError(f"fit_core: coarse must be a positive int, got {coarse!r}")
+    if noise is not None and jnp.ndim(noise) != 0:
+        raise ValueError(f"fit_core: noise must be a scalar (or None), got shape {jnp.shape(noise)}")
     elliptical = model == "elliptical"
     dtype = init.center.dtype
     n_valid = jnp.sum(valid)
