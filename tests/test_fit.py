@@ -4,6 +4,7 @@ import functools
 import math
 import warnings
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -751,6 +752,39 @@ def test_short_arc_refits_flag_another_minimum_that_fits_as_well(other_R, other_
     assert float(out.torus.R) == float(winner.torus.R)
     assert bool(out.converged) is not ambiguous
     assert ("ambiguous" in out.message) is ambiguous
+
+
+@pytest.mark.parametrize("first_rms, refit_rms, n_valid, kept", [
+    (1.1, 1.0, 500, "refit"),  # a cost 84 lower (chi-square 99% at 7: 18.5)
+    (1.01, 1.0, 500, "first"),  # 8 lower: both explain the data
+    (1.1, None, 500, "first"),  # the refit does not converge
+    (1.1, 1.0, 1001, "first"),  # a scan above THIN_REFIT_MAX: no refit
+])
+def test_a_small_scans_fit_is_refitted_from_a_thinner_tube(first_rms, refit_rms, n_valid, kept):
+    # A fit of a small scan is repeated from its own torus with a thinner
+    # tube, and the refit kept only where its robust cost is clearly lower.
+    from torusfit._fit import _api
+
+    assert _api.THIN_REFIT_MAX == 1000
+    se = np.full(7, 1e-2)
+    first = _fake_result(Torus(np.zeros(3), np.array([0.0, 0.0, 1.0]), 2.0, 0.55, 0.55), first_rms, se)
+    refit = _fake_result(Torus(np.zeros(3), np.array([0.0, 0.0, 1.0]), 2.0, 0.5, 0.5), refit_rms or 1.0, se)
+    if refit_rms is None:
+        refit = eqx.tree_at(lambda r: r.converged, refit, jnp.asarray(False))
+    starts = []
+
+    def run(start):
+        starts.append(start)
+        return refit
+
+    out = _api._thinner_refit(first, np.arange(1200) < n_valid, run)
+    assert out is (refit if kept == "refit" else first)
+    if n_valid > _api.THIN_REFIT_MAX:
+        assert not starts
+    else:
+        (start,) = starts
+        np.testing.assert_allclose([float(start.r1), float(start.r2)], [_api.THIN_REFIT * 0.55] * 2)
+        np.testing.assert_allclose(float(start.R), 2.0)
 
 
 def test_the_start_sees_each_pixel_of_a_small_scan_once(monkeypatch):

@@ -559,6 +559,37 @@ def _other_basins(result: FitResult, points, valid, run, swapped=False) -> FitRe
     return best
 
 
+# A fit of at most THIN_REFIT_MAX measurements (a small or distant scan) is
+# repeated from its own end with the tube THIN_REFIT times as thick. Over so
+# few returns the robust float32 loss is rough at the scale of the standard
+# errors, and fits of two fresh-seed full pipe elbows (552 and 718 returns,
+# Kinect noise) ended with the tube 10.8% and 2.4% too fat, 156 and 78 above
+# the robust cost of the truth's minimum, which the refit from the thinner
+# tube reaches (a refit from the end itself stays there).
+THIN_REFIT_MAX = 1000
+THIN_REFIT = 0.9
+
+
+def _thinner_refit(result: FitResult, valid, run) -> FitResult:
+    """``result``, or the fit from its torus with both tube radii scaled by
+    :data:`THIN_REFIT` where ``valid`` (flat: the fitted measurements) holds
+    at most :data:`THIN_REFIT_MAX` and that fit converges at a
+    :func:`_robust_cost` lower by more than :data:`AMBIGUOUS_CHI2` (a
+    likelihood-ratio test at 1%: the refit does not move a fit among minima
+    that explain the data equally well). ``run(start)`` fits from a start."""
+    torus = result.torus
+    n_valid = int(np.sum(valid))
+    if n_valid > THIN_REFIT_MAX or not bool(np.all(np.isfinite(np.asarray(torus.center)))):
+        return result
+    start = Torus(torus.center, torus.axis, torus.R, THIN_REFIT * torus.r1, THIN_REFIT * torus.r2)
+    refit = run(jax.tree.map(lambda x: jnp.asarray(x, np.asarray(torus.R).dtype), start))
+    scale = min(float(result.scale), float(refit.scale))
+    if not (bool(refit.converged) and np.isfinite(scale) and scale > 0):
+        return result
+    better = _robust_cost(refit, scale, n_valid) < _robust_cost(result, scale, n_valid) - AMBIGUOUS_CHI2[len(result.names)]
+    return refit if better else result
+
+
 # A fit whose residual scale exceeds this many times the depth noise seen
 # between neighbouring inlier pixels does not explain the data.
 MISMATCH_RATIO = 3.0
@@ -870,8 +901,9 @@ def fit(
         first_steps = result.iterations
         result = run(result.torus)
         result = eqx.tree_at(lambda r: r.iterations, result, result.iterations + first_steps)
-    if init is None:  # an automatic start: on a short arc, three more
+    if init is None:  # an automatic start: on a short arc, three more; on a small scan, one more
         result = _other_basins(result, points.reshape(-1, 3), fit_valid.reshape(-1), run)
+        result = _thinner_refit(result, fit_valid.reshape(-1), run)
     return _finish(result, degenerate, start_time, depth.shape, image, mismatch if result is checked else None)
 
 
