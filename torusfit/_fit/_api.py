@@ -579,15 +579,15 @@ def _thinner_refit(result: FitResult, valid, run) -> FitResult:
     that explain the data equally well). ``run(start)`` fits from a start."""
     torus = result.torus
     n_valid = int(np.sum(valid))
-    if n_valid > THIN_REFIT_MAX or not bool(np.all(np.isfinite(np.asarray(torus.center)))):
+    if n_valid > THIN_REFIT_MAX or not all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(torus)):
         return result
     start = Torus(torus.center, torus.axis, torus.R, THIN_REFIT * torus.r1, THIN_REFIT * torus.r2)
     refit = run(jax.tree.map(lambda x: jnp.asarray(x, np.asarray(torus.R).dtype), start))
     scale = min(float(result.scale), float(refit.scale))
     if not (bool(refit.converged) and np.isfinite(scale) and scale > 0):
         return result
-    better = _robust_cost(refit, scale, n_valid) < _robust_cost(result, scale, n_valid) - AMBIGUOUS_CHI2[len(result.names)]
-    return refit if better else result
+    gain = _robust_cost(result, scale, n_valid) - _robust_cost(refit, scale, n_valid)
+    return refit if gain > AMBIGUOUS_CHI2[len(result.names)] else result
 
 
 # A fit whose residual scale exceeds this many times the depth noise seen
