@@ -776,7 +776,10 @@ def fit(
             :data:`ARC_RETRY`). For images, a fit from the automatic start
             whose residuals are several times the depth noise between
             neighbouring pixels is repeated from up to
-            :data:`MISMATCH_RESTARTS` fresh starts.
+            :data:`MISMATCH_RESTARTS` fresh starts. A fit of at most
+            :data:`THIN_REFIT_MAX` measurements is repeated once from a
+            thinner tube and the repeat kept where its robust cost is
+            clearly lower (:func:`_thinner_refit`).
         loss: ``"cauchy"`` (default), ``"huber"`` or ``"linear"``. Cauchy's
             loss is redescending: it ignores gross outliers (returns from
             behind, flying pixels, the rays past the end of a pipe-elbow
