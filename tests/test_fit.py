@@ -918,10 +918,13 @@ def test_the_depth_noise_caps_a_starts_inflated_noise_scale(monkeypatch):
     truth = case.scan.truth
     noise = _api.depth_noise(case.scan.depth, np.isfinite(case.scan.depth))
     assert 0.0025 < noise < 0.0040
-    err = _errors(torusfit.fit_scan(case.scan), truth)
+    # float32, as the benchmark fits it (the test session has x64 on).
+    o, d = (np.asarray(x, np.float32) for x in case.scan.rays())
+    depth = np.asarray(case.scan.depth, np.float32)
+    err = _errors(torusfit.fit(o, d, depth), truth)
     assert err["center"] < 0.01 and err["R"] < 0.02 and err["r1"] < 0.03, err
     monkeypatch.setattr(_api, "depth_noise", lambda depth, mask: math.nan)
-    uncapped = _errors(torusfit.fit_scan(case.scan), truth)
+    uncapped = _errors(torusfit.fit(o, d, depth), truth)
     assert uncapped["r1"] > 0.2, uncapped
 
 
