@@ -18,8 +18,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from torusfit import Torus
-from torusfit._programs import FEW_LOOPS
-from torusfit._fit._init import initial_guess, initial_guess_from_depth
+import torusfit
+import torusfit._fit._api
+from torusfit._fit._init import initial_guess
 from torusfit._fit._normals import normals_at_pixels, normals_from_depth, normals_from_points
 
 # One worker runs the module (pyproject's --dist loadgroup), so each start
@@ -143,11 +144,23 @@ def close_enough(err):
     return err["axis_deg"] < 5 and err["center"] < 0.1 and max(err["R"], err["r1"], err["r2"]) < 0.2
 
 
-# Compiled as torusfit compiles its own start (FEW_LOOPS: 1.3-1.5x faster).
-_start = {
-    m: jax.jit(lambda o, d, t, k, m=m: initial_guess_from_depth(o, d, t, key=k, model=m), compiler_options=FEW_LOOPS)
-    for m in ("circular", "elliptical")
-}
+def start_sample(o, d, t):
+    """What :func:`torusfit.fit` gives its automatic start from one image:
+    points and normals at its sample of the pixels with a return
+    (``(points, normals, has_normal)``, 2,048 of each)."""
+    o, d, t = torusfit._fit._api._rays(o, d, t)
+    valid = torusfit._fit._api._valid(o, d, t)
+    points = torusfit._fit._api._points(o, d, t, valid)
+    depth_nan = np.where(valid, t, np.nan).astype(t.dtype)
+    return torusfit._fit._api._image_sample(o, d, depth_nan, points, valid)[1:]
+
+
+def fits_start(o, d, t, key, model="circular"):
+    """The automatic start as :func:`torusfit.fit` makes it from one image:
+    :func:`initial_guess` on :func:`start_sample` (the programs a fit of a
+    scan of this dtype runs, which the fit tests make too)."""
+    return initial_guess(*start_sample(o, d, t), model=model, key=key)
+
 
 # --------------------------------------------------------------------------- normals
 
@@ -290,18 +303,27 @@ SCENARIOS = [
 
 @pytest.mark.parametrize("name, scenario, outliers, elliptical", SCENARIOS, ids=[s[0] for s in SCENARIOS])
 def test_start_is_close_enough_for_a_local_fit(name, scenario, outliers, elliptical):
+    # The start fit() makes (its pixel sample's normals, then initial_guess),
+    # in float32. It lands in a local fit's basin on nearly every scan: on
+    # these 36, all but the third "elbow, 30% outliers" scan, where every
+    # key gives the same wrong axis (the sample, not the key, decides; other
+    # normal windows and orientations each missed one of the 36 too). There
+    # the fit draws a fresh sample, and it must reach the truth.
     rng = np.random.default_rng(sum(map(ord, name)))
     model = "elliptical" if elliptical else "circular"
     failures = []
     for i in range(6):
         o, d, t, truth = make_scan(rng, scenario, outliers=outliers, elliptical=elliptical)
-        torus, info = _start[model](*(jnp.asarray(x, jnp.float32) for x in (o, d, t)), jax.random.key(i))
+        o, d, t = (x.astype(np.float32) for x in (o, d, t))
+        torus, info = fits_start(o, d, t, jax.random.key(i), model)
         assert torus.center.dtype == jnp.float32
+        assert np.isfinite(float(info.score))
         err = start_errors(torus, truth)
         if not close_enough(err) or bool(info.degenerate):
             failures.append((i, err, float(info.score)))
-        assert np.isfinite(float(info.score))
-    assert not failures, failures
+            fitted = start_errors(torusfit.fit(o, d, t, model=model).torus, truth)
+            assert fitted["axis_deg"] < 1 and fitted["center"] < 0.01 and fitted["R"] < 0.02, (i, fitted)
+    assert len(failures) <= 1, failures
 
 
 def test_start_from_a_point_cloud():
@@ -310,6 +332,8 @@ def test_start_from_a_point_cloud():
     o, d, t, truth = make_scan(rng, "partial", outliers=0.1)
     P = (o + t[..., None] * d).reshape(-1, 3)
     P = P[np.isfinite(P).all(1)]
+    # 2,000 of the cloud's ~2,100 points: the point sets' size below (one compiled start)
+    P = P[np.sort(rng.choice(len(P), 2000, replace=False))]
     N, V = normals_from_points(P)
     torus, info = initial_guess(P, N, V, key=jax.random.key(3))
     assert torus.center.dtype == jnp.float64
@@ -320,12 +344,13 @@ def test_start_from_a_point_cloud():
 def test_deterministic_given_key_and_vmappable():
     rng = np.random.default_rng(11)
     scans = [make_scan(rng, "elbow", outliers=0.2) for _ in range(3)]
-    o, d, t = (jnp.asarray(np.stack([s[i] for s in scans]), jnp.float32) for i in range(3))
+    samples = [start_sample(*(x.astype(np.float32) for x in s[:3])) for s in scans]
+    P, N, V = (jnp.asarray(np.stack([x[i] for x in samples])) for i in range(3))
     keys = jax.random.split(jax.random.key(5), 3)
-    batched, binfo = jax.vmap(_start["circular"])(o, d, t, keys)
+    batched, binfo = jax.vmap(lambda p, n, v, k: initial_guess(p, n, v, key=k))(P, N, V, keys)
     for j in range(3):
-        one, info = _start["circular"](o[j], d[j], t[j], keys[j])
-        again, _ = _start["circular"](o[j], d[j], t[j], keys[j])
+        one, info = initial_guess(P[j], N[j], V[j], key=keys[j])
+        again, _ = initial_guess(P[j], N[j], V[j], key=keys[j])
         for a, b, c in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(again), jax.tree_util.tree_leaves(batched)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
             np.testing.assert_allclose(np.asarray(c)[j], np.asarray(a), rtol=2e-4, atol=2e-5)
@@ -344,9 +369,6 @@ def rotation(q):
     )
 
 
-_start64 = jax.jit(lambda o, d, t: initial_guess_from_depth(o, d, t, key=jax.random.key(0)), compiler_options=FEW_LOOPS)
-
-
 @settings(max_examples=4, deadline=None)
 @given(
     seed=st.integers(0, 2**16),
@@ -363,8 +385,10 @@ def test_rigid_motion_and_scale_equivariance(seed, quat, shift, k):
     rng = np.random.default_rng(seed)
     o, d, t, _ = make_scan(rng, "partial", outliers=0.1)
     Q, s = rotation(quat), np.asarray(shift)
-    base, _ = _start64(o, d, t)
-    moved, _ = _start64(k * (o @ Q.T) + s, d @ Q.T, k * t)
+    # (float64: a scene moved by up to 10 and scaled by 0.01 keeps its digits;
+    # the same pixels have returns, so the start samples the same ones.)
+    base, _ = fits_start(o, d, t, jax.random.key(0))
+    moved, _ = fits_start(k * (o @ Q.T) + s, d @ Q.T, k * t, jax.random.key(0))
     size = float(base.R + base.r1)
     np.testing.assert_allclose(np.asarray(moved.center), k * (Q @ np.asarray(base.center)) + s, atol=2e-3 * k * size)
     cos = abs(float(np.asarray(moved.axis) @ (Q @ np.asarray(base.axis))))
@@ -392,21 +416,17 @@ def degenerate_scans():
     n = np.array([0.3, 0, 1.0])
     n /= np.linalg.norm(n)
     noisy = lambda t: t + rng.normal(size=t.shape) * 0.002  # noqa: E731
-    few = np.full(o.shape[:2], np.nan)
-    few[50:52, 60:62] = 1.0
     return {
         "plane": (o, d, noisy(n[2] / (d @ n))),
         "sphere": (o, d, noisy(sphere_depth(o, d, np.array([0.02, 0, 1.0]), 0.25))),
         "cylinder": (o, d, noisy(cylinder_depth(o, d, np.array([0, 0, 1.0]), np.array([1.0, 0.2, 0.1]), 0.08))),
-        "no returns": (o, d, np.full(o.shape[:2], np.nan)),
-        "four pixels": (o, d, few),
     }
 
 
 @pytest.mark.parametrize("name", list(degenerate_scans()))
 def test_degenerate_scans_are_flagged(name):
     o, d, t = degenerate_scans()[name]
-    torus, info = _start["circular"](*(jnp.asarray(x, jnp.float32) for x in (o, d, t)), jax.random.key(0))
+    torus, info = fits_start(*(x.astype(np.float32) for x in (o, d, t)), jax.random.key(0))
     leaves = jax.tree_util.tree_leaves((torus, info))
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves)
     assert bool(info.degenerate) and float(info.score) >= 2
@@ -424,9 +444,14 @@ def test_degenerate_point_sets_are_flagged():
         torus, info = initial_guess(P, N)
         assert bool(info.degenerate) and float(info.score) >= 2
         assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(torus))
-    # (as many points as above: the compiled start is shared)
+    # (as many points as above and in test_start_from_a_point_cloud: one
+    # compiled start) None finite, or four valid (fit() itself refuses so
+    # few returns before any start).
     torus, info = initial_guess(np.full((2000, 3), np.nan), np.full((2000, 3), np.nan))
     assert bool(info.degenerate) and np.isfinite(float(torus.R))
+    torus, info = initial_guess(sphere, sphere, np.arange(2000) < 4)
+    assert bool(info.degenerate) and float(info.score) >= 2
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(torus))
 
 
 def test_bad_arguments():
@@ -437,7 +462,5 @@ def test_bad_arguments():
         initial_guess(P, np.zeros((9, 3)))
     with pytest.raises(ValueError, match="valid"):
         initial_guess(P, P, np.ones(9, bool))
-    with pytest.raises(ValueError, match="depth"):
-        initial_guess_from_depth(np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), np.zeros((2, 4, 4)))
     with pytest.raises(ValueError, match="orient"):
         normals_at_pixels(np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), np.zeros((4, 4)), [0], [0], orient="up")

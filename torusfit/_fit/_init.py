@@ -63,11 +63,10 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
 from .._distance import signed_distance
-from .._programs import FEW_LOOPS, stored_jit, tuned_jit
+from .._programs import FEW_LOOPS, stored_jit
 from .._torus import Torus
-from ._normals import normals_at_pixels
 
-__all__ = ["initial_guess", "initial_guess_from_depth", "InitInfo"]
+__all__ = ["initial_guess", "InitInfo"]
 
 _MODELS = ("circular", "elliptical")
 
@@ -493,12 +492,12 @@ _STATIC = ("elliptical", "n_hypotheses", "n_spine", "sample_size", "n_score", "n
 
 
 def _core(
-    P, Nrm, V, n_valid, key, flip=None, *, elliptical, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish, n_refine
+    P, Nrm, V, n_valid, key, *, elliptical, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish, n_refine
 ):
     """The start from a fixed-size random sample ``P, Nrm`` (``(M, 3)``) with
-    mask ``V``; ``n_valid`` is only reported. ``flip`` (``(M,)`` bool) gives
-    a second orientation of the normals for the spine hypotheses; by default
-    the opposite one."""
+    mask ``V``; ``n_valid``, the number of valid points it was drawn from,
+    is reported, and below 8 flags the start degenerate. The spine
+    hypotheses try the normals as given and reversed."""
     dtype = P.dtype
     finfo = jnp.finfo(dtype)
     V = V & jnp.all(jnp.isfinite(P), -1) & jnp.all(jnp.isfinite(Nrm), -1)
@@ -541,8 +540,7 @@ def _core(
     # the data), for normals facing out of and into the tube.
     if n_spine > 0:
         t = jnp.exp(jnp.linspace(jnp.log(0.025), jnp.log(2.0), n_spine)).astype(dtype)
-        alt = -Nh if flip is None else jnp.where(flip[:n_score, None], -Nh, Nh)
-        Nsp = jnp.concatenate([jnp.broadcast_to(Nh, (n_spine,) + Nh.shape), jnp.broadcast_to(alt, (n_spine,) + Nh.shape)])
+        Nsp = jnp.concatenate([jnp.broadcast_to(Nh, (n_spine,) + Nh.shape), jnp.broadcast_to(-Nh, (n_spine,) + Nh.shape)])
         a_sp, q_sp = _spine_hypotheses(Xh, Nsp, wh, jnp.concatenate([t, t]), 4)
         a = jnp.concatenate([a, a_sp])
         q = jnp.concatenate([q, q_sp])
@@ -583,7 +581,9 @@ def _core(
     extent = jnp.sqrt(jnp.max(jnp.where(ws > 0, jnp.sum((Xs - torus.center) ** 2, -1), 0)))
     simpler = jnp.min(jnp.stack(_simpler_models(Xs, Ns, ws)))
     margin = simpler / jnp.maximum(resid, finfo.tiny)
-    empty = jnp.sum(ws) < 8
+    # (Fewer than 8 distinct points: the sample repeats them, and a torus
+    # through them says nothing.)
+    empty = (jnp.sum(ws) < 8) | (n_valid < 8)
     degenerate = (
         empty
         | (margin < 2)
@@ -629,24 +629,6 @@ def _from_points(points, normals, valid, key, *, n_points, **static):
     # A fixed-size random sample of the valid points (with replacement).
     idx = jax.random.choice(k_sub, Vf.shape[0], (n_points,), p=p)
     return _core(P[idx], Nrm[idx], V[idx], n_valid, k_core, **static)
-
-
-@tuned_jit(compiler_options=FEW_LOOPS, static_argnames=_STATIC + ("n_points", "radius"))
-def _from_depth(origins, directions, depth, key, *, n_points, radius, **static):
-    H, W = depth.shape
-    has = (jnp.isfinite(depth) & (depth > 0)).reshape(-1)
-    n_valid = jnp.sum(has)
-    k_sub, k_core = jax.random.split(key)
-    hf = has.astype(depth.dtype)
-    p = jnp.where(n_valid > 0, hf / jnp.maximum(jnp.sum(hf), 1), 1 / hf.shape[0])
-    idx = jax.random.choice(k_sub, hf.shape[0], (n_points,), p=p)
-    rows, cols = idx // W, idx % W
-    # One reweighting (not the default two): the hypotheses' robust fits
-    # absorb the rest, at a quarter of the normals' cost.
-    P, Nrm, V = normals_at_pixels(origins, directions, depth, rows, cols, radius=radius, n_irls=1, orient="convex")
-    # The spine hypotheses also try the normals facing the sensor.
-    flip = jnp.sum(Nrm * directions[rows, cols], -1) > 0
-    return _core(P, Nrm, V, n_valid, k_core, flip, **static)
 
 
 def _check_options(model, n_hypotheses, sample_size, n_points, n_score):
@@ -729,67 +711,6 @@ def initial_guess(
         valid.astype(bool),
         jax.random.key(0) if key is None else key,
         n_points=n_points,
-        **_static(model, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish),
-    )
-
-
-def initial_guess_from_depth(
-    origins: Float[ArrayLike, "H W 3"],
-    directions: Float[ArrayLike, "H W 3"],
-    depth: Float[ArrayLike, "H W"],
-    *,
-    model: str = "circular",
-    key: PRNGKeyArray | None = None,
-    radius: int = 3,
-    n_hypotheses: int = 24,
-    n_spine: int = 16,
-    sample_size: int = 12,
-    n_points: int = 2048,
-    n_score: int = 256,
-    n_irls: int = 4,
-    n_polish: int = 6,
-) -> tuple[Torus, InitInfo]:
-    """A starting torus from one depth image, without the truth.
-
-    Samples ``n_points`` pixels with a return, fits normals there only
-    (:func:`~torusfit._fit._normals.normals_at_pixels`, a ``(2 radius +
-    1)^2`` window, ``orient="convex"``), and runs :func:`initial_guess` on
-    them: far cheaper than normals for the whole image. Pixels whose depth is
-    an outlier mostly get no normal and drop out here.
-
-    Arguments:
-        origins, directions, depth: ``(H, W, 3)``, ``(H, W, 3)``, ``(H, W)``,
-            as ``Camera.rays()`` gives the rays (``t = depth``), NaN depth for
-            no return. For several views, ``jax.vmap`` and keep the best
-            ``info.score``, or pass their points and normals together to
-            :func:`initial_guess`.
-        The other arguments are those of :func:`initial_guess`.
-
-    Returns:
-        ``(torus, info)`` as :func:`initial_guess`; ``info.n_valid`` counts the
-        pixels with a return. Jittable and vmappable over scans.
-    """
-    _check_options(model, n_hypotheses, sample_size, n_points, n_score)
-    depth = jnp.asarray(depth)
-    dtype = jnp.result_type(depth, float)
-    depth = depth.astype(dtype)
-    if depth.ndim != 2:
-        raise ValueError(f"depth must have shape (H, W), got {depth.shape}")
-    shape = depth.shape + (3,)
-    try:
-        origins = jnp.broadcast_to(jnp.asarray(origins, dtype), shape)
-        directions = jnp.broadcast_to(jnp.asarray(directions, dtype), shape)
-    except ValueError:
-        raise ValueError(
-            f"origins {jnp.shape(origins)} and directions {jnp.shape(directions)} must broadcast to {shape}"
-        ) from None
-    return _from_depth(
-        origins,
-        directions,
-        depth,
-        jax.random.key(0) if key is None else key,
-        n_points=n_points,
-        radius=radius,
         **_static(model, n_hypotheses, n_spine, sample_size, n_score, n_irls, n_polish),
     )
 
