@@ -306,9 +306,10 @@ def test_start_is_close_enough_for_a_local_fit(name, scenario, outliers, ellipti
     # The start fit() makes (its pixel sample's normals, then initial_guess),
     # in float32. It lands in a local fit's basin on nearly every scan: on
     # these 36, all but the third "elbow, 30% outliers" scan, where every
-    # key gives the same wrong axis (the sample, not the key, decides; other
-    # normal windows and orientations each missed one of the 36 too). There
-    # the fit draws a fresh sample, and it must reach the truth.
+    # key gives the same wrong axis (the sample, not the key, decides; with
+    # other normal windows or orientations one or two of the 24 circular
+    # scans with elbows or outliers missed instead). There the fit draws a
+    # fresh sample, and it must reach the truth.
     rng = np.random.default_rng(sum(map(ord, name)))
     model = "elliptical" if elliptical else "circular"
     failures = []
