@@ -305,11 +305,12 @@ SCENARIOS = [
 def test_start_is_close_enough_for_a_local_fit(name, scenario, outliers, elliptical):
     # The start fit() makes (its pixel sample's normals, then initial_guess),
     # in float32. It lands in a local fit's basin on nearly every scan: on
-    # these 36, all but the third "elbow, 30% outliers" scan, where every
-    # key gives the same wrong axis (the sample, not the key, decides; with
+    # these 36, all but the third "elbow, 30% outliers" scan, where each of
+    # four keys gives the same wrong axis (the sample, not the key, decides; with
     # other normal windows or orientations one or two of the 24 circular
-    # scans with elbows or outliers missed instead). There the fit draws a
-    # fresh sample, and it must reach the truth.
+    # scans with elbows or outliers missed instead). There fit() itself must
+    # still reach the truth (it draws a second start; its short-arc refits
+    # alone got there too).
     rng = np.random.default_rng(sum(map(ord, name)))
     model = "elliptical" if elliptical else "circular"
     failures = []
