@@ -309,8 +309,8 @@ def test_start_is_close_enough_for_a_local_fit(name, scenario, outliers, ellipti
     # four keys gives the same wrong axis (the sample, not the key, decides; with
     # other normal windows or orientations one or two of the 24 circular
     # scans with elbows or outliers missed instead). There fit() itself must
-    # still reach the truth (it draws a second start; its short-arc refits
-    # alone got there too).
+    # still reach the truth (it draws a second start; with its restarts off
+    # it got there too).
     rng = np.random.default_rng(sum(map(ord, name)))
     model = "elliptical" if elliptical else "circular"
     failures = []
