@@ -787,10 +787,14 @@ def test_a_small_scans_fit_is_refitted_from_a_thinner_tube(first_rms, refit_rms,
         np.testing.assert_allclose(float(start.R), 2.0)
 
 
+@SHARED_F32
 def test_the_start_sees_each_pixel_of_a_small_scan_once(monkeypatch):
     # A scan with fewer returns than the start's fixed pixel sample pads the
     # sample with repeats; they must not reach the start (a few hundred
     # normals seen a dozen times each made it fail on small, far elbows).
+    # float32, as the group's other fits of this scan: fit() has begun making
+    # its fitting core (in a thread) when the start raises, and in float64
+    # that was a program no test calls (20 s of two busy cores).
     from torusfit._fit import _api
 
     class Seen(Exception):
@@ -807,7 +811,7 @@ def test_the_start_sees_each_pixel_of_a_small_scan_once(monkeypatch):
     depth = np.asarray(scan.depth, np.float32)
     # A sample larger than the returns: it has repeats.
     monkeypatch.setattr(_api, "N_NORMALS", int(np.isfinite(depth).sum()) + 1000)
-    o, d = scan.rays()
+    o, d = (x.astype(jnp.float32) for x in scan.rays())
     with pytest.raises(Seen):
         torusfit.fit(o, d, depth)
 

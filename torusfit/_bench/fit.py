@@ -96,7 +96,7 @@ import data_synth
 import jax
 import jax.numpy as jnp
 import torusfit
-from torusfit._fit._params import from_report, report_vector, tangent_basis
+from torusfit._fit._params import from_report, param_names, report_vector, tangent_basis
 from torusfit._programs import programs_made
 from torusfit._threads import cores
 
@@ -329,7 +329,7 @@ def param_errors(fitted, truth, elliptical: bool) -> np.ndarray:
     return np.asarray(e)
 
 
-PARAM_NAMES = ("cx", "cy", "cz", "axis_e1", "axis_e2", "R", "r1", "r2")
+PARAM_NAMES = param_names(elliptical=True)
 
 
 @functools.partial(jax.jit, static_argnames="elliptical")

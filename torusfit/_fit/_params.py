@@ -76,5 +76,6 @@ def report_vector(torus: Torus, elliptical: bool) -> Float[Array, " P"]:
 
 
 def param_names(elliptical: bool) -> tuple[str, ...]:
+    """The names of :func:`report_vector`'s entries."""
     names = ("cx", "cy", "cz", "axis_e1", "axis_e2", "R", "r1")
     return names + ("r2",) if elliptical else names

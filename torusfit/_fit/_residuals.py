@@ -340,16 +340,6 @@ def robust(r: Float[Array, " N"], loss: str, scale) -> Float[Array, " N"]:
     return scale * jnp.where(small, x, jnp.sign(x) * root)
 
 
-def robust_weights(r: Float[Array, " N"], loss: str, scale) -> Float[Array, " N"]:
-    """IRLS weights ``rho'(r) / r`` (1 for the linear loss)."""
-    if loss == "linear":
-        return jnp.ones_like(r)
-    x = jnp.abs(r / scale)
-    if loss == "huber":
-        return jnp.where(x <= 1, 1, 1 / jnp.maximum(x, 1))
-    return 1 / (1 + x * x)
-
-
 def kth_smallest(a: Float[Array, " N"], k) -> Float[Array, ""]:
     """The ``k``-th smallest (0-based) of the non-negative ``a`` (``inf``
     allowed), exactly, without a sort: bisection on the bit patterns, which

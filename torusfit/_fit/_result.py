@@ -8,6 +8,7 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from .._torus import Torus
+from ._params import param_names
 
 # torusfit's own checks, as bits of FitResult.flags.
 FLAG_TOO_FEW = 1
@@ -79,8 +80,8 @@ class FitResult(eqx.Module):
 
     @property
     def names(self) -> tuple[str, ...]:
-        names = ("cx", "cy", "cz", "axis_e1", "axis_e2", "R", "r1")
-        return names + ("r2",) if self.model == "elliptical" else names
+        """The parameters of ``stderr`` and ``covariance``, in their order."""
+        return param_names(self.model == "elliptical")
 
     @property
     def message(self) -> str:
