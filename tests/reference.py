@@ -55,7 +55,8 @@ where the first-hit decision changes.  It is the minimum of
   Critical points of ``h`` along the ray are the roots of
   ``G = (p tau + q/2) rho - R (a tau + b/2)`` (``G = rho dH/dtau`` up to a
   constant factor); they are found as the real roots of the quartic ``G * G~`` (``G~`` the
-  same with ``+R``), found in float64 and classified by ``|G| <= |G~|`` (h is
+  same with ``+R``), found in float64 and classified by ``|G| <= |G~|`` or ``|G|``
+  negligible (a root of both, as on a ray parallel to the axis; h is
   stationary there, so the margin is insensitive to their position).  The axis
   crossing (a kink of ``rho``) is added when the ray meets the axis.  Coincident
   root pairs on the axis (the poles of a spindle torus, where the true sheet and
@@ -81,6 +82,9 @@ from mpmath import mp, mpf
 DPS = 50
 _IM_TOL = mpf("1e-20")
 _RES_TOL = mpf("1e-30")
+# |G| below this (sizes^2; the float64 candidates' own error is ~1e-16) is a
+# critical point whatever |G~| is.
+_G_TOL = mpf("1e-12")
 _TAU_KEEP = 8  # critical points farther than this (in sizes) from closest approach are irrelevant
 
 
@@ -362,7 +366,9 @@ class RayTorus:
                 rho = self.rho(tau)
                 t1 = (self.p * tau + self.q / 2) * rho
                 t2 = self.Rn * (self.a * tau + self.b / 2)
-                if abs(t1 - t2) <= abs(t1 + t2):
+                # Where t2 vanishes too, G and G~ share the root (a ray parallel to the
+                # axis, at y = 0) and their signs are rounding noise: keep it.
+                if abs(t1 - t2) <= abs(t1 + t2) or abs(t1 - t2) <= _G_TOL:
                     out.append(tau)
         if self.a > 0:
             tk = -self.b / (2 * self.a)

@@ -104,6 +104,52 @@ def test_tangency_margin_outer_equator(delta, side):
     assert h.tangency_margin == pytest.approx(delta, rel=1e-6)
 
 
+@pytest.mark.parametrize("delta", [1e-5, 1e-8])
+@pytest.mark.parametrize("side", [1, -1])
+@pytest.mark.parametrize("equator", ["outer", "inner"])
+def test_tangency_margin_of_rays_parallel_to_a_tilted_axis(delta, side, equator):
+    # Rays parallel to axes that are not coordinate axes: at 50 digits the
+    # direction's radial part is rounding noise (~1e-51), not zero, and G and
+    # G~ then share the critical point at y = 0 with signs of that noise. (A
+    # fresh-seed sweep counted such a float32 near miss, 4e-9 L outside the
+    # outer equator, as a wrong decision: its margin had come out infinite.)
+    R, r1, r2 = 2.44666004, 0.18666361, 0.22000608  # r1 < r2: the margin is the radial gap
+    rng = np.random.default_rng(3)
+    for _ in range(8):
+        C = rng.uniform(-10, 10, 3)
+        A = rng.normal(size=3)
+        A /= np.linalg.norm(A)
+        w = np.cross(A, rng.normal(size=3))
+        w /= np.linalg.norm(w)
+        rho = R + r1 + side * delta if equator == "outer" else R - r1 - side * delta
+        h = first_hit(C, A, R, r1, r2, C + rho * w - 12.0 * A, A)
+        assert h.hit == (side < 0)
+        # a near miss: the graze at y = 0; a hit through the equator's lip:
+        # the depth between its two roots
+        assert h.tangency_margin == pytest.approx(delta, rel=1e-6), (C, A)
+
+
+def test_margin_of_the_sweeps_parallel_near_miss():
+    # The fresh-seed sweep's ray (bench_accuracy --n 2000 --seed 2512250,
+    # parallel_axis, float32 inputs): exactly parallel to the axis, 5.6e-8
+    # outside the outer equator. Its margin must be that gap (it had come out
+    # infinite, so a float32 hit there counted as a wrong decision).
+    C = np.float32([-2.1976735591888428, -2.771527051925659, 8.9075927734375])
+    A = np.float32([0.9035996198654175, -0.40880098938941956, -0.12802140414714813])
+    R, r1, r2 = np.float32([2.446660041809082, 0.18666361272335052, 0.2200060784816742])
+    o = np.float32([-12.07107925415039, 2.7528111934661865, 12.833791732788086])
+    h = first_hit(C, A, R, r1, r2, o, A)
+    with mp.workdps(50):
+        a = [mpf(float(x)) for x in A]
+        q = [mpf(float(x)) - mpf(float(c)) for x, c in zip(o, C)]
+        n = mp.sqrt(sum(x * x for x in a))
+        y = sum(x * z for x, z in zip(q, a)) / n
+        rho = mp.sqrt(sum(x * x for x in q) - y * y)
+        gap = float(rho - mpf(float(R)) - mpf(float(r1)))
+    assert not h.hit and 5e-8 < gap < 6e-8
+    assert h.tangency_margin == pytest.approx(gap, rel=1e-6)
+
+
 def test_t_range():
     R, r, D = 2.0, 0.5, 10.0
     h = first_hit(O3, Z, R, r, r, [D, 0, 0], [-1, 0, 0], t_min=8.0)
