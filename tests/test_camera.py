@@ -141,6 +141,13 @@ def test_invalid_camera_names_the_field(kwargs, field):
         Camera(**args)
 
 
+def test_complex_values_raise_naming_the_field():
+    with pytest.raises(TypeError, match="Camera.fx"):
+        Camera(width=4, height=3, fx=2.0 + 1j, fy=2.0, cx=1.5, cy=1.0)
+    with pytest.raises(TypeError, match="eye"):
+        Camera.look_at([0.0, 0, 1j], [0.0, 0, 1], [0.0, 1, 0], width=4, height=3, fx=2.0)
+
+
 def test_look_at_rejects_parallel_up():
     with pytest.raises(ValueError, match="parallel"):
         Camera.look_at([0.0, 0, 0], [0.0, 0, 1], [0.0, 0, 1], width=4, height=3, fx=2.0)

@@ -321,6 +321,15 @@ def torus_from_vector(x):
     return Torus(x[0:3], x[3:6], x[6], x[7], x[8])
 
 
+def test_bad_points_raise_naming_them():
+    T = Torus([0.0, 0, 0], [0, 0, 1.0], 1.0, 0.3, 0.3)
+    with pytest.raises(ValueError, match=r"points must have shape \(\.\.\., 3\), got \(5, 2\)"):
+        signed_distance(T, np.zeros((5, 2)))
+    with pytest.raises(TypeError, match="signed_distance: inputs must be real"):
+        signed_distance(T, np.zeros((5, 3), complex))
+    assert float(signed_distance(T, np.array([[2, 0, 0]]))[0]) == pytest.approx(0.7)  # integers are points
+
+
 def test_gradients_match_finite_differences():
     rng = np.random.default_rng(6)
     center, axis, R, r1, r2 = random_torus(rng)

@@ -235,6 +235,10 @@ def test_bad_input_raises_before_tracing():
         torusfit.fit(o, d, np.ones((20, 30)), init="torus")
     with pytest.raises(ValueError, match="points"):
         torusfit.fit_points(np.zeros((100, 2)))
+    with pytest.raises(TypeError, match="fit: inputs must be real"):
+        torusfit.fit(o, d, np.ones((20, 30), complex))
+    with pytest.raises(TypeError, match="fit_points: inputs must be real"):
+        torusfit.fit_points(np.zeros((100, 3), complex))
     cloud = np.random.default_rng(0).normal(size=(200, 3))
     with pytest.raises(ValueError, match="normals are finite"):
         torusfit.fit_points(cloud, normals=np.full((200, 3), np.nan))

@@ -318,6 +318,17 @@ def test_bad_shapes_raise():
         Torus(np.zeros(2), np.array([0, 0, 1.0]), 1.0, 0.1, 0.1)
 
 
+def test_complex_inputs_raise_rather_than_lose_their_imaginary_parts():
+    T = _torus(np.float64)
+    o, d = np.zeros((4, 3)), np.ones((4, 3))
+    with pytest.raises(TypeError, match="intersect: inputs must be real"):
+        intersect(T, o.astype(complex), d)
+    with pytest.raises(TypeError, match="raycast: inputs must be real"):
+        torusfit.raycast(T, o, d.astype(complex))
+    with pytest.raises(TypeError, match="Torus.R"):
+        Torus(np.zeros(3), np.array([0, 0, 1.0]), 1.0 + 0j, 0.1, 0.1)
+
+
 def test_nested_lists_are_rays_too():
     T = _torus(np.float64)
     o, d = [[-5.0, 0.0, 0.0], [-5.0, 0.0, 2.0]], [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]

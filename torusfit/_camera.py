@@ -18,20 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-
-def _as_float(x) -> Array:
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.result_type(float))
-    return x
-
-
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+from ._arrays import as_float, is_concrete
 
 
 def _check_finite(name: str, x) -> None:
-    if _is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+    if is_concrete(x) and not np.all(np.isfinite(np.asarray(x))):
         raise ValueError(f"Camera.{name} must be finite, got {np.asarray(x)!r}")
 
 
@@ -79,22 +70,22 @@ class Camera(eqx.Module):
         for name, n in (("width", width), ("height", height)):
             if isinstance(n, bool) or int(n) != n or int(n) <= 0:
                 raise ValueError(f"Camera.{name} must be a positive integer, got {n!r}")
-        fx, fy, cx, cy = (_as_float(x) for x in (fx, fy, cx, cy))
+        fx, fy, cx, cy = (as_float(x, f"Camera.{n}") for x, n in zip((fx, fy, cx, cy), ("fx", "fy", "cx", "cy")))
         if pose is not None:
             if rotation is not None or translation is not None:
                 raise ValueError("Camera takes either pose= or rotation=/translation=, not both")
-            pose = _as_float(pose)
+            pose = as_float(pose, "Camera.pose")
             if pose.shape[-2:] != (4, 4):
                 raise ValueError(f"Camera.pose must have shape (..., 4, 4), got {pose.shape}")
-            if _is_concrete(pose):
+            if is_concrete(pose):
                 last = np.asarray(pose)[..., 3, :]
                 if not np.allclose(last, [0.0, 0.0, 0.0, 1.0], atol=1e-6):
                     raise ValueError(f"Camera.pose must have last row [0, 0, 0, 1], got {last!r}")
             rotation, translation = pose[..., :3, :3], pose[..., :3, 3]
         else:
-            rotation = jnp.eye(3, dtype=fx.dtype) if rotation is None else _as_float(rotation)
+            rotation = jnp.eye(3, dtype=fx.dtype) if rotation is None else as_float(rotation, "Camera.rotation")
             translation = (
-                jnp.zeros(3, dtype=fx.dtype) if translation is None else _as_float(translation)
+                jnp.zeros(3, dtype=fx.dtype) if translation is None else as_float(translation, "Camera.translation")
             )
         if rotation.shape[-2:] != (3, 3):
             raise ValueError(f"Camera.rotation must have shape (..., 3, 3), got {rotation.shape}")
@@ -107,9 +98,9 @@ class Camera(eqx.Module):
         _check_finite("rotation", rotation)
         _check_finite("translation", translation)
         for name, x in (("fx", fx), ("fy", fy)):
-            if _is_concrete(x) and np.any(np.asarray(x) <= 0):
+            if is_concrete(x) and np.any(np.asarray(x) <= 0):
                 raise ValueError(f"Camera.{name} must be > 0, got {np.asarray(x)!r}")
-        if _is_concrete(rotation):
+        if is_concrete(rotation):
             rot = np.asarray(rotation, dtype=np.float64)
             tol = 1e-4 if rotation.dtype == jnp.float32 else 1e-8
             gram = np.swapaxes(rot, -1, -2) @ rot
@@ -174,15 +165,15 @@ class Camera(eqx.Module):
         fy = fx if fy is None else fy
         cx = (width - 1) / 2 if cx is None else cx
         cy = (height - 1) / 2 if cy is None else cy
-        eye, target, up = (_as_float(x) for x in (eye, target, up))
+        eye, target, up = (as_float(x, f"Camera.look_at {n}") for x, n in zip((eye, target, up), ("eye", "target", "up")))
         forward = target - eye
         fnorm = jnp.linalg.norm(forward, axis=-1, keepdims=True)
-        if _is_concrete(fnorm) and np.any(np.asarray(fnorm) == 0):
+        if is_concrete(fnorm) and np.any(np.asarray(fnorm) == 0):
             raise ValueError("Camera.look_at eye and target must differ")
         z = forward / fnorm
         x = jnp.cross(z, jnp.broadcast_to(up, z.shape))
         xnorm = jnp.linalg.norm(x, axis=-1, keepdims=True)
-        if _is_concrete(xnorm) and np.any(
+        if is_concrete(xnorm) and np.any(
             np.asarray(xnorm) <= 1e-6 * np.linalg.norm(np.asarray(up), axis=-1, keepdims=True)
         ):
             raise ValueError("Camera.look_at up must not be parallel to the viewing direction")

@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from ._arrays import float_dtype
 from ._torus import Torus
 
 __all__ = ["signed_distance", "ellipse_signed_distance"]
@@ -281,7 +282,11 @@ def signed_distance(torus: Torus, points: Float[ArrayLike, "*batch 3"]) -> Float
         torus field with exact, finite first derivatives, also on the surface,
         on the axis and on the tube's centre circle.
     """
-    return _signed_distance(torus, jnp.asarray(points))
+    points = jnp.asarray(points)
+    if points.shape[-1:] != (3,):
+        raise ValueError(f"signed_distance: points must have shape (..., 3), got {points.shape}")
+    float_dtype("signed_distance", points)  # complex points raise
+    return _signed_distance(torus, points)
 
 
 # Jitted so that a call outside jit compiles once per shape rather than

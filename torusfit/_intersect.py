@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from ._arrays import float_dtype
 from ._programs import stored_jit
 from ._quartic import accelerated_newton, quartic_breakpoints, taylor2_step
 from ._sharding import padded_size, ray_mesh, ray_spec
@@ -473,9 +474,7 @@ def _prepare(torus, origins, directions, t_min, t_max, caller):
     leaves = [torus.center, torus.axis, torus.R, torus.r1, torus.r2, *rays]
     if torus.sweep is not None:
         leaves += [torus.ref_dir, torus.sweep]
-    dtype = jnp.result_type(*leaves, jnp.float32)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(float)
+    dtype = float_dtype(caller, *leaves)
     cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     C, A, R, r1, r2 = map(cast, (torus.center, torus.axis, torus.R, torus.r1, torus.r2))
     o, d = (tuple(map(cast, x)) if isinstance(x, tuple) else cast(x) for x in (origins, directions))

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._arrays import float_dtype
 from ._intersect import intersect
 from ._programs import stored_jit
 from ._sharding import ray_mesh, ray_spec
@@ -69,8 +70,8 @@ def raycast(
         torus: an unbatched :class:`Torus`.
         origins, directions: ``(N, 3)`` arrays (numpy, memory-mapped or JAX).
         chunk: rays per chunk (default 262,144).
-        dtype: working dtype (default: float32, or the inputs' float64 when
-            x64 is enabled).
+        dtype: working dtype (default: float32; float64 for float64 or
+            integer inputs when x64 is enabled, as in :func:`intersect`).
         progress: called as ``progress(done, total)`` after each chunk.
         out: preallocated outputs to fill (e.g. ``np.lib.format.open_memmap``
             files for batches larger than memory): a dict with any of the
@@ -100,9 +101,7 @@ def raycast(
     if chunk < 1:
         raise ValueError(f"raycast: chunk must be positive, got {chunk}")
     if dtype is None:
-        dtype = jnp.result_type(origins.dtype, directions.dtype, jnp.float32)
-        if not jnp.issubdtype(dtype, jnp.floating):
-            dtype = jnp.float32
+        dtype = float_dtype("raycast", origins.dtype, directions.dtype)
     dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
     n = origins.shape[0]
     shapes = dict(t=((n,), dtype), hit=((n,), bool), point=((n, 3), dtype), normal=((n, 3), dtype))

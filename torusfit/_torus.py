@@ -5,21 +5,11 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def _as_float(x) -> Array:
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.result_type(float))
-    return x
+from ._arrays import as_float, is_concrete
 
 
 def _check_finite(name: str, x) -> np.ndarray:
@@ -84,36 +74,37 @@ class Torus(eqx.Module):
         ref_dir: ArrayLike | None = None,
         sweep: ArrayLike | None = None,
     ):
-        center, axis, R, r1, r2 = (_as_float(x) for x in (center, axis, R, r1, r2))
+        center, axis, R, r1, r2 = (as_float(x, f"Torus.{n}") for x, n in zip(
+            (center, axis, R, r1, r2), ("center", "axis", "R", "r1", "r2")))
         _check_vec3("center", center)
         _check_vec3("axis", axis)
         if (ref_dir is None) != (sweep is None):
             raise ValueError("Torus.ref_dir and Torus.sweep must be given together")
         values = dict(center=center, axis=axis, R=R, r1=r1, r2=r2)
         if ref_dir is not None:
-            ref_dir, sweep = _as_float(ref_dir), _as_float(sweep)
+            ref_dir, sweep = as_float(ref_dir, "Torus.ref_dir"), as_float(sweep, "Torus.sweep")
             _check_vec3("ref_dir", ref_dir)
             values.update(ref_dir=ref_dir, sweep=sweep)
         for name, x in values.items():
-            if _is_concrete(x):
+            if is_concrete(x):
                 _check_finite(name, x)
         for name in ("R", "r1", "r2"):
             x = values[name]
-            if _is_concrete(x) and np.any(np.asarray(x) <= 0):
+            if is_concrete(x) and np.any(np.asarray(x) <= 0):
                 raise ValueError(f"Torus.{name} must be > 0, got {np.asarray(x)!r}")
         norm = jnp.linalg.norm(axis, axis=-1, keepdims=True)
-        if _is_concrete(norm) and np.any(np.asarray(norm) == 0):
+        if is_concrete(norm) and np.any(np.asarray(norm) == 0):
             raise ValueError("Torus.axis must be non-zero")
         axis = axis / norm
         if ref_dir is not None:
             ref_dir = ref_dir - jnp.sum(ref_dir * axis, -1, keepdims=True) * axis
             rnorm = jnp.linalg.norm(ref_dir, axis=-1, keepdims=True)
-            if _is_concrete(rnorm) and np.any(np.asarray(rnorm) <= 1e-6 * np.max(
+            if is_concrete(rnorm) and np.any(np.asarray(rnorm) <= 1e-6 * np.max(
                 np.linalg.norm(np.asarray(values["ref_dir"]), axis=-1)
             )):
                 raise ValueError("Torus.ref_dir must be non-zero and not parallel to the axis")
             ref_dir = ref_dir / rnorm
-            if _is_concrete(sweep) and np.any(
+            if is_concrete(sweep) and np.any(
                 (np.asarray(sweep) <= 0) | (np.asarray(sweep) > 2 * math.pi + 1e-6)
             ):
                 raise ValueError(f"Torus.sweep must be in (0, 2 pi], got {np.asarray(sweep)!r}")

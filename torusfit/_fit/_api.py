@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._arrays import float_dtype
 from .._intersect import _bucket as _ray_bucket
 from .._sharding import padded_size, ray_mesh, shard_rays
 from .._threads import map_in_threads
@@ -77,13 +78,8 @@ def _key(key):
 
 def _array(x):
     """``x`` if it is an array (NumPy, JAX), else ``np.asarray(x)``: nested
-    lists too, which JAX's type promotion (:func:`_dtype`) does not take."""
+    lists too, which JAX's type promotion (:func:`float_dtype`) does not take."""
     return x if hasattr(x, "dtype") else np.asarray(x)
-
-
-def _dtype(*xs):
-    dt = jnp.result_type(*xs, jnp.float32)
-    return dt if jnp.issubdtype(dt, jnp.floating) else jnp.result_type(float)
 
 
 def _rays(origins, directions, depth):
@@ -92,7 +88,7 @@ def _rays(origins, directions, depth):
     stages runs in NumPy: as eager JAX operations it would compile dozens of
     small programs in a new process and dispatch each one in every fit."""
     origins, directions, depth = map(_array, (origins, directions, depth))
-    dt = np.dtype(_dtype(origins, directions, depth))
+    dt = np.dtype(float_dtype("fit", origins, directions, depth))
     depth = np.asarray(depth, dt)
     o, d = np.asarray(origins, dt), np.asarray(directions, dt)
     for name, x in (("origins", o), ("directions", d)):
@@ -948,7 +944,7 @@ def fit_points(
     _check_options(model, loss, solver, backend, max_steps, remove_planes, loss_scale=loss_scale)
     ray_mesh(devices)
     points = _array(points)
-    pts = np.asarray(points, np.dtype(_dtype(points)))
+    pts = np.asarray(points, np.dtype(float_dtype("fit_points", points)))
     if pts.ndim != 2 or pts.shape[-1] != 3:
         raise ValueError(f"fit_points: points must have shape (N, 3), got {pts.shape}")
     valid = _finite3(pts)
