@@ -327,6 +327,8 @@ def test_complex_inputs_raise_rather_than_lose_their_imaginary_parts():
         torusfit.raycast(T, o, d.astype(complex))
     with pytest.raises(TypeError, match="Torus.R"):
         Torus(np.zeros(3), np.array([0, 0, 1.0]), 1.0 + 0j, 0.1, 0.1)
+    with pytest.raises(TypeError, match="Torus.r1 must be real numbers, got 'thin'"):
+        Torus(np.zeros(3), np.array([0, 0, 1.0]), 1.0, "thin", 0.1)
 
 
 def test_nested_lists_are_rays_too():

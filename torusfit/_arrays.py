@@ -25,8 +25,12 @@ def float_dtype(caller: str, *xs):
 def as_float(x, name: str) -> Array:
     """``x`` as a JAX array: floating values as they are (a Python float
     stays weakly typed), integers and bools as JAX's default float; complex
-    values raise a ``TypeError`` naming ``name``."""
-    x = jnp.asarray(x)
+    values, and values that are not numbers, raise a ``TypeError`` naming
+    ``name``."""
+    try:
+        x = jnp.asarray(x)
+    except TypeError as err:
+        raise TypeError(f"{name} must be real numbers, got {x!r:.80}") from err
     if jnp.issubdtype(x.dtype, jnp.complexfloating):
         raise TypeError(f"{name} must be real, got {x.dtype} values")
     return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
