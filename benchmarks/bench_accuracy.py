@@ -71,6 +71,19 @@ def _outputs(fields, segment):
     return jnp.concatenate([h.t[..., None], h.point, h.normal], axis=-1)
 
 
+def _fields(case, idx=slice(None)):
+    """The rays ``idx`` of ``case`` as float64 JAX arrays: the torus's and rays'
+    fields (in :data:`FIELDS`' order) and the segment's keywords (``{}`` for full tori)."""
+    import jax.numpy as jnp
+
+    fields = tuple(jnp.asarray(case[k][idx], jnp.float64) for k in ("center", "axis", "R", "r1", "r2",
+                                                                     "origins", "directions"))
+    segment = {}
+    if case.get("sweep") is not None:
+        segment = dict(ref_dir=jnp.asarray(case["ref_dir"][idx]), sweep=jnp.asarray(case["sweep"][idx]))
+    return fields, segment
+
+
 def _differences(fields, segment, i, steps):
     """Central differences of the 7 outputs of every ray with respect to each
     component of field ``i``, ``steps`` per ray, Richardson-extrapolated twice
@@ -103,13 +116,7 @@ def _checked_hits(case, n):
     tube's, where the normal is undefined, as the accuracy metric has it), on
     segments ``CUT_CLEARANCE`` from the cuts; and the reference margins (how
     far each ray is from a change of its first root) of those."""
-    import jax.numpy as jnp
-
-    segment = {}
-    if case.get("sweep") is not None:
-        segment = dict(ref_dir=jnp.asarray(case["ref_dir"]), sweep=jnp.asarray(case["sweep"]))
-    fields = tuple(jnp.asarray(case[k], jnp.float64) for k in ("center", "axis", "R", "r1", "r2",
-                                                                "origins", "directions"))
+    fields, segment = _fields(case)
     out = np.asarray(_outputs(fields, segment))
     d = np.asarray(case["directions"])
     cos = np.abs(np.sum(out[:, 4:] * d, -1)) / np.linalg.norm(d, axis=-1)
@@ -134,8 +141,6 @@ def _checked_hits(case, n):
 
 def derivative_sweep(args):
     """``--derivatives``: jacfwd against central differences (see the module docstring)."""
-    import jax.numpy as jnp
-
     eps = float(np.finfo(np.float64).eps)
     print(f"torusfit.intersect derivatives (float64): up to {args.n} checkable hits/category, "
           f"seed {args.seed}; error = max |jacfwd - differences| over t, point and normal, "
@@ -150,11 +155,7 @@ def derivative_sweep(args):
         if idx.size == 0:
             print(f"| {cat} | 0 | | | | |", flush=True)
             continue
-        seg = {}
-        if case.get("sweep") is not None:
-            seg = dict(ref_dir=jnp.asarray(case["ref_dir"][idx]), sweep=jnp.asarray(case["sweep"][idx]))
-        sel = tuple(jnp.asarray(case[k][idx], jnp.float64) for k in ("center", "axis", "R", "r1", "r2",
-                                                                      "origins", "directions"))
+        sel, seg = _fields(case, idx)
         J = jax.vmap(jax.jacfwd(_outputs))(sel, seg)
         out = np.asarray(_outputs(sel, seg))
         scale = np.minimum(np.asarray(sel[3]), np.asarray(sel[4]))

@@ -31,6 +31,5 @@ def as_float(x, name: str) -> Array:
         x = jnp.asarray(x)
     except TypeError as err:
         raise TypeError(f"{name} must be real numbers, got {x!r:.80}") from err
-    if jnp.issubdtype(x.dtype, jnp.complexfloating):
-        raise TypeError(f"{name} must be real, got {x.dtype} values")
+    float_dtype(name, x)  # complex values raise
     return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
