@@ -8,6 +8,11 @@ markdown table per dtype.  The reference costs a few ms per ray on one core::
     python benchmarks/bench_accuracy.py --n 500 --categories near_tangent segments
     python benchmarks/bench_accuracy.py --save-failures /tmp/acc   # .npz of failing rays
     python benchmarks/bench_accuracy.py --derivatives --n 200       # jacfwd against differences
+    python benchmarks/bench_accuracy.py --stress thin --n 500       # every category on thin tori
+
+``--stress`` lays one of issue 2's categories over all the others (every section
+elliptical, thin tori, far origins, far from the world origin, unnormalised
+directions; ``tests/cases.py``'s ``STRESSES``) where the category leaves that choice open.
 
 ``--derivatives`` checks instead, in float64, ``jax.jacfwd`` of each hit's ``t``,
 ``point`` and ``normal`` with respect to every torus field, the origin and the
@@ -139,18 +144,22 @@ def _checked_hits(case, n):
     return idx, margins
 
 
+def _stress_note(args) -> str:
+    return f", stress {args.stress} ({cases.STRESSES[args.stress]})" if args.stress else ""
+
+
 def derivative_sweep(args):
     """``--derivatives``: jacfwd against central differences (see the module docstring)."""
     eps = float(np.finfo(np.float64).eps)
     print(f"torusfit.intersect derivatives (float64): up to {args.n} checkable hits/category, "
-          f"seed {args.seed}; error = max |jacfwd - differences| over t, point and normal, "
+          f"seed {args.seed}{_stress_note(args)}; error = max |jacfwd - differences| over t, point and normal, "
           f"relative to the largest of those differences (or, for a field the hit barely "
           f"depends on, to the hit's sensitivity to a unit length); per ray and field the "
           f"step of least error; bar 1e-8 + the differences' rounding floor\n")
     print("| category | hits checked | over the bar | median error | worst error | its field |")
     print("|---|---|---|---|---|---|")
     for cat in args.categories:
-        case = cases.generate(cat, 4 * args.n, args.seed)
+        case = cases.generate(cat, 4 * args.n, args.seed, args.stress)
         idx, margin = _checked_hits(case, args.n)
         if idx.size == 0:
             print(f"| {cat} | 0 | | | | |", flush=True)
@@ -198,6 +207,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--categories", nargs="*", default=list(cases.CATEGORIES))
     ap.add_argument("--dtypes", nargs="*", default=["float32", "float64"])
+    ap.add_argument("--stress", choices=sorted(cases.STRESSES), default=None,
+                    help="lay another category over each: " + "; ".join(f"{k}: {v}" for k, v in cases.STRESSES.items()))
     ap.add_argument("--save-failures", metavar="PREFIX", default=None,
                     help="write PREFIX_<category>_<dtype>.npz with the failing rays")
     ap.add_argument("--derivatives", action="store_true",
@@ -207,7 +218,7 @@ def main(argv=None):
         derivative_sweep(args)
         return
 
-    print(f"torusfit.intersect accuracy: {args.n} rays/category, seed {args.seed}, "
+    print(f"torusfit.intersect accuracy: {args.n} rays/category, seed {args.seed}{_stress_note(args)}, "
           f"ambiguous = margin < {TANGENCY_FACTOR:g} eps L\n")
     for dtype in args.dtypes:
         eps = float(np.finfo(dtype).eps)
@@ -218,7 +229,7 @@ def main(argv=None):
               "| dist p99 | dist max | nrm p99 | nrm max | ref s |")
         print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for cat in args.categories:
-            case = cases.round_case(cases.generate(cat, args.n, args.seed), dtype)
+            case = cases.round_case(cases.generate(cat, args.n, args.seed, args.stress), dtype)
             t, hit, normal = cases.run_intersect(case, dtype)
             t0 = time.perf_counter()
             refs = reference.reference_batch(case)

@@ -65,11 +65,22 @@ def _loguniform(rng, lo, hi, n):
     return 10.0 ** rng.uniform(math.log10(lo), math.log10(hi), n)
 
 
+# The tube's shape where a category leaves it open: r1 / R, the fraction of
+# elliptical sections and their r2 / r1 (generate's stresses change these).
+_SECTION_DEFAULTS = dict(ratio=(0.05, 0.8), elliptic=0.5, ell_range=(10**-0.3, 10**0.3))
+_SECTION = dict(_SECTION_DEFAULTS)
+
+
 class _Tori:
     """A batch of tori plus helpers to place points on / in them."""
 
-    def __init__(self, rng, n, *, ratio=(0.05, 0.8), elliptic=0.5, ell_range=(10**-0.3, 10**0.3),
+    def __init__(self, rng, n, *, ratio=None, elliptic=None, ell_range=None,
                  center_scale=3.0, R=None, r1=None, r2=None, center=None):
+        # The section's defaults: the category's own, else those a stress
+        # sets (see generate), else these.
+        ratio = _SECTION["ratio"] if ratio is None else ratio
+        elliptic = _SECTION["elliptic"] if elliptic is None else elliptic
+        ell_range = _SECTION["ell_range"] if ell_range is None else ell_range
         self.rng = rng
         self.n = n
         self.A = _rand_unit(rng, n)
@@ -394,10 +405,49 @@ _GENERATORS = {
 assert tuple(_GENERATORS) == CATEGORIES
 
 
-def generate(category: str, n: int, seed: int = 0) -> dict:
-    """``n`` rays (each with its own torus) of one category, float64, reproducible."""
+# Stresses laid over a category (generate's ``stress``): issue 2's other
+# categories combined with it. Section stresses set the tube's shape where
+# the category leaves it open; the others move the rays or the scene.
+STRESSES = {
+    "elliptical": "every section elliptical, r2 / r1 log-uniform in [0.1, 10]",
+    "thin": "r1 / R log-uniform in [1e-3, 1e-2], every section elliptical as above",
+    "far": "origins moved back along the ray by 1e2 to 1e4 torus sizes",
+    "world": "torus and rays moved 1e3 from the world origin",
+    "unnormalised": "directions scaled by 1e-3 to 1e3",
+}
+
+
+def _stressed(case: dict, stress: str, rng) -> dict:
+    n = len(case["R"])
+    if stress == "far":
+        size = case["R"] + np.maximum(case["r1"], case["r2"])
+        d = _unit(case["directions"])
+        case["origins"] = case["origins"] - (_loguniform(rng, 1e2, 1e4, n) * size)[:, None] * d
+    elif stress == "world":
+        shift = _rand_unit(rng, 1)[0] * 1e3
+        case["center"] = case["center"] + shift
+        case["origins"] = case["origins"] + shift
+    elif stress == "unnormalised":
+        case["directions"] = case["directions"] * _loguniform(rng, 1e-3, 1e3, n)[:, None]
+    return case
+
+
+def generate(category: str, n: int, seed: int = 0, stress: str | None = None) -> dict:
+    """``n`` rays (each with its own torus) of one category, float64, reproducible;
+    ``stress`` (a key of :data:`STRESSES`) lays another category over it."""
+    if stress is not None and stress not in STRESSES:
+        raise ValueError(f"unknown stress {stress!r}; expected one of {sorted(STRESSES)}")
     rng = np.random.default_rng([seed, zlib.crc32(category.encode())])
-    case = _GENERATORS[category](rng, n)
+    if stress in ("elliptical", "thin"):
+        _SECTION.update(elliptic=1.0, ell_range=(0.1, 10.0))
+        if stress == "thin":
+            _SECTION.update(ratio=(1e-3, 1e-2))
+    try:
+        case = _GENERATORS[category](rng, n)
+    finally:
+        _SECTION.update(_SECTION_DEFAULTS)
+    if stress is not None:
+        case = _stressed(case, stress, np.random.default_rng([seed, zlib.crc32(stress.encode()), 1]))
     for key in ("center", "axis", "origins", "directions"):
         assert case[key].shape == (n, 3), (category, key, case[key].shape)
         assert np.all(np.isfinite(case[key]))

@@ -1,6 +1,7 @@
 """Adversarial accuracy of ``torusfit.intersect`` against the 50-digit mpmath reference.
 
-Every category of ``tests/cases.py`` is run in float32 and float64.  The inputs are
+Every category of ``tests/cases.py`` is run in float32 and float64, and the hardest
+three under each of its stresses (another category laid over them).  The inputs are
 rounded to the working dtype first, and the reference (``tests/reference.py``, which
 does not use torusfit) is evaluated on exactly those rounded values.  With
 ``L = size + |d| t`` (``size = R + max(r1, r2)``) and ``eps`` the working dtype's
@@ -79,10 +80,30 @@ def _save_failures(category, dtype, case, t, hit, normal, refs, sc, mask):
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("category", cases.CATEGORIES)
 def test_accuracy(category, dtype):
-    eps = float(np.finfo(dtype).eps)
     case = cases.round_case(cases.generate(category, N_RAYS, SEED), dtype)
+    _check(category, dtype, case, _references(category, dtype, case))
+
+
+# The categories whose first root is hardest to isolate, a third of the rays
+# each, under each stress (tests/cases.py's STRESSES): issue 2's categories
+# combined, as users' rays combine them.
+STRESSED = ("near_tangent", "along_tube", "parallel_axis")
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("stress", sorted(cases.STRESSES))
+def test_accuracy_under_stress(stress, dtype):
+    n = N_RAYS // len(STRESSED)
+    parts = [cases.generate(cat, n, SEED, stress) for cat in STRESSED]
+    case = {k: (np.concatenate([p[k] for p in parts]) if isinstance(v, np.ndarray) else v)
+            for k, v in parts[0].items()}
+    case = cases.round_case(case, dtype)
+    _check(f"{stress} stress", dtype, case, reference.reference_batch(case))
+
+
+def _check(category, dtype, case, refs):
+    eps = float(np.finfo(dtype).eps)
     t, hit, normal = cases.run_intersect(case, dtype)
-    refs = _references(category, dtype, case)
     sc = reference.score(refs, t, hit, normal, eps, TANGENCY_FACTOR)
     s = reference.summarize(sc)
     print(
@@ -112,5 +133,5 @@ def test_accuracy(category, dtype):
         with np.errstate(invalid="ignore"):
             bad |= ~(sc[key] <= bar) & ~np.isnan(sc[key])
     if failures:
-        path = _save_failures(category, dtype, case, t, hit, normal, refs, sc, bad)
+        path = _save_failures(category.replace(" ", "_"), dtype, case, t, hit, normal, refs, sc, bad)
         pytest.fail(f"{category}/{dtype}: " + "; ".join(failures) + f" (cases saved to {path})")
