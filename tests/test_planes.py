@@ -146,3 +146,21 @@ def test_a_flat_tubes_top_taken_for_a_plane_is_fitted_after_all():
     cov, _ = crb(case, True)
     z = param_errors(res.torus, case.scan.truth, True) / np.sqrt(np.diag(cov))
     assert np.all(np.abs(z) < 4), z
+
+
+@pytest.mark.xdist_group("float32-elliptical-120x90")
+def test_a_reclaimed_top_refits_from_a_fresh_start_too():
+    # data_synth's elliptical scan 103 (r2/r1 = 0.4, 160x120): its flat top is
+    # set aside as a plane, and the torus fitted to the rest has r2 15% short.
+    # Refitted with the top from there, it stopped in a minimum 13% short, 94
+    # standard errors off; a fit from a fresh start on all the returns
+    # reaches the truth's minimum at a lower robust cost, and is kept.
+    scan = data_synth.synth("elliptical", seed=103)
+    mask, _, _, _ = _mask(scan)
+    assert mask.any()  # a plane is set aside: the case this test is about
+    o, d = scan.rays()
+    res = torusfit.fit(np.asarray(o, np.float32), np.asarray(d, np.float32),
+                       np.asarray(scan.depth, np.float32), model="elliptical")
+    assert bool(res.converged), res.message
+    err = data_synth.errors(res.torus, scan.truth)
+    assert abs(err["r2"]) < 0.01 and abs(err["r1"]) < 0.01 and err["center"] < 0.002, err

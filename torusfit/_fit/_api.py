@@ -183,7 +183,13 @@ def _start(points, normals, nvalid, model, key, init):
 # A plane set aside whose returns the fitted torus explains, more than this
 # fraction of them within the inlier band, was the torus's own surface (the
 # flat top of a flat-sectioned torus seen from above passes the plane tests
-# over 40% of the returns): the fit is repeated with them.
+# over 40% of the returns): the fit is repeated with them, from its own end
+# and, after an automatic start, from a fresh start on all the returns (the
+# sample before the planes were set aside; see _refit_with_plane). Fitted
+# without its flat top, an elliptical preset's torus (r2 / r1 = 0.4, 2,673
+# returns) came out with r2 15% short, and the refit from there stopped in a
+# minimum 13% short (94 standard errors off, 373 above the robust cost of the
+# truth's minimum, which the fresh start reaches).
 PLANE_EXPLAINED = 0.5
 PLANE_CHECK = 1024
 
@@ -710,6 +716,29 @@ def _restarts(result: FitResult, degenerate, depth, valid, run, samples, model, 
     return min(tried, key=lambda rdm: _robust_cost(rdm[0], scale, n_valid))
 
 
+def _refit_with_plane(result: FitResult, degenerate, sample, valid, run, model, key):
+    """The fit repeated on ``valid`` (flat: the measurements with the plane's)
+    from ``result``'s end, as ``(result, degenerate)``; with ``sample``
+    (:func:`initial_guess`'s points, normals and mask on all the returns;
+    ``None`` after a given start) also from a fresh automatic start, the two
+    fits from one thread per core at once, the fresh one kept where it
+    converges at a :func:`_robust_cost` lower by more than
+    :data:`AMBIGUOUS_CHI2` (as :func:`_thinner_refit`: not a move among
+    minima that explain the data equally well; see :data:`PLANE_EXPLAINED`).
+    ``run(start)`` fits from a start."""
+    if sample is None:
+        return run(result.torus), degenerate
+    guess, info = initial_guess(*sample, model=model, key=key)
+    dtype = np.asarray(result.torus.R).dtype
+    refit, fresh = map_in_threads(run, [result.torus, jax.tree.map(lambda x: jnp.asarray(x, dtype), guess)])
+    scale = min(float(refit.scale), float(fresh.scale))
+    if not (bool(fresh.converged) and np.isfinite(scale) and scale > 0):
+        return refit, degenerate
+    n_valid = int(np.sum(valid))
+    gain = _robust_cost(refit, scale, n_valid) - _robust_cost(fresh, scale, n_valid)
+    return (fresh, bool(info.degenerate)) if gain > AMBIGUOUS_CHI2[len(result.names)] else (refit, degenerate)
+
+
 def _finish(result: FitResult, degenerate, start_time, shape, depth=None, mismatch=None) -> FitResult:
     """The result with the start's and the mismatch check's verdicts folded
     in; ``mismatch`` is :func:`_mismatched` of this result against the images
@@ -859,6 +888,7 @@ def fit(
     else:
         sample, sampled, normals, nvalid = draw(valid)
     all_valid, first_sample = valid, None
+    all_sample = (sampled, normals, nvalid)  # (the sample of all returns)
     if remove_planes:
         ranges = _at_valid(valid, lambda i: depth.reshape(-1)[i] * _norm3(d.reshape(-1, 3)[i]), 0)
         valid, nvalid = _set_planes_aside(points, valid, sample, normals, nvalid, ranges, image=depth.ndim >= 2)
@@ -898,7 +928,8 @@ def fit(
         fit_valid = fitted(all_valid)
         run = functools.partial(run.func, flat, fit_valid.reshape(-1), **run.keywords)
         first_steps = result.iterations
-        result = run(result.torus)
+        result, degenerate = _refit_with_plane(result, degenerate, all_sample if init is None else None,
+                                               fit_valid, run, model, jax.random.fold_in(k_init, 2))
         result = eqx.tree_at(lambda r: r.iterations, result, result.iterations + first_steps)
     if init is None:  # an automatic start: on a short arc, three more; on a small scan, one more
         result = _other_basins(result, points.reshape(-1, 3), fit_valid.reshape(-1), run)
