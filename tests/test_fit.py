@@ -134,6 +134,40 @@ def test_not_a_torus_is_not_a_confident_fit():
     assert res.message
 
 
+@pytest.mark.xdist_group("float32-elliptical-120x90")  # with test_planes' 160x120 elliptical scan
+def test_a_tall_section_fitted_from_a_degenerate_start_is_not_flagged():
+    # data_synth's elliptical scan 82, a tube 2.2 times as tall as wide:
+    # every automatic start is degenerate (a section of r1 / R 0.99, where a
+    # plane, sphere or cylinder fits the sample 50 times better), yet the fit
+    # from there reaches the truth, its noise a fifth of the simpler shapes'
+    # residual: the start's verdict is withdrawn.
+    scan = data_synth.synth("elliptical", seed=82)
+    o, d = (np.asarray(x, np.float32) for x in scan.rays())
+    res = torusfit.fit(o, d, np.asarray(scan.depth, np.float32), model="elliptical")
+    err = data_synth.errors(res.torus, scan.truth)
+    assert err["center"] < 1e-3 and max(abs(err[k]) for k in ("R", "r1", "r2")) < 5e-3, err
+    assert bool(res.converged), res.message
+
+
+def test_a_cylinder_is_not_a_confident_fit():
+    # The start's tests' cylinder (radius 0.08, 1 m away, 3,861 returns): its
+    # fit converges in the solver, to a torus of R = 9 whose tube is locally
+    # the cylinder, and its residuals are the noise. Only the start's verdict,
+    # that a simpler shape fits the data as well as a torus, keeps it from
+    # claiming success; a fit that explains the data far better than the
+    # simpler shapes withdraws that verdict (fit's SIMPLER_LIFT), and this
+    # one must not.
+    from test_init import degenerate_scans
+
+    o, d, t = (np.asarray(x, np.float32) for x in degenerate_scans()["cylinder"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = torusfit.fit(o, d, t)
+    assert not bool(res.converged), res.message
+    assert "the automatic start is degenerate" in res.message
+    assert any(issubclass(w.category, torusfit.FitWarning) for w in caught)
+
+
 @SHARED_F32
 @pytest.mark.parametrize("restarts", [0, None])  # none, or the default number
 def test_a_start_that_does_not_explain_the_data_is_replaced(monkeypatch, restarts):

@@ -158,13 +158,16 @@ START_TRIES = 4
 
 
 def _start(points, normals, nvalid, model, key, init):
+    """The start (``init``, or the best of up to :data:`START_TRIES`
+    automatic ones), whether it is degenerate, and the robust residual of the
+    simpler shapes fitted to the same sample (``None`` for ``init``)."""
     if init is not None:
         if not isinstance(init, Torus):
             raise ValueError(f"fit: init must be a torusfit.Torus, got {type(init).__name__}")
         if init.batch_shape != () or init.is_segment:
             raise ValueError("fit: init must be a single, full torus")
         r2 = init.r2 if model == "elliptical" else init.r1
-        return Torus(init.center, init.axis, init.R, init.r1, r2), False
+        return Torus(init.center, init.axis, init.R, init.r1, r2), False, None
     # A start that looks degenerate may just have drawn poor samples (a small
     # torus beside many outliers): draw again, and keep the best score.
     best = None
@@ -177,7 +180,10 @@ def _start(points, normals, nvalid, model, key, init):
             best = guess, info
         if not bool(info.degenerate):
             break
-    return best[0], bool(best[1].degenerate)
+    # (The robust residual of the best of a plane, a sphere and a cylinder,
+    # in the input's units: see _finish.)
+    simpler = float(best[1].simpler_margin) * float(best[1].residual)
+    return best[0], bool(best[1].degenerate), simpler
 
 
 # A plane set aside whose returns the fitted torus explains, more than this
@@ -739,13 +745,32 @@ def _refit_with_plane(result: FitResult, degenerate, sample, valid, run, model, 
     return (fresh, bool(info.degenerate)) if gain > AMBIGUOUS_CHI2[len(result.names)] else (refit, degenerate)
 
 
-def _finish(result: FitResult, degenerate, start_time, shape, depth=None, mismatch=None) -> FitResult:
+# A degenerate start's verdict (a plane, sphere or cylinder fits the sample
+# about as well as the start's torus) is withdrawn where the fit itself
+# explains the data and its noise scale is below the simpler shapes' robust
+# residual by this factor: the data are then no such shape, only the start
+# was poor. (Tall sections, r2 / r1 above 2, gave degenerate starts from
+# every key, sections of r1 / R 0.99 with residuals of a quarter of R, yet
+# fits within 0.02% of the truth, their noise a fifth of the simpler
+# shapes', flagged all the same.) A fitted plane, sphere or cylinder has the
+# noise of the simpler shape that fits it, so keeps the verdict.
+SIMPLER_LIFT = 3.0
+
+
+def _finish(result: FitResult, degenerate, start_time, shape, depth=None, mismatch=None,
+            simpler=None) -> FitResult:
     """The result with the start's and the mismatch check's verdicts folded
     in; ``mismatch`` is :func:`_mismatched` of this result against the images
-    ``depth`` where already known (``None``: checked here)."""
+    ``depth`` where already known (``None``: checked here); ``simpler`` is
+    the simpler shapes' robust residual on the start's sample (see
+    :data:`SIMPLER_LIFT`; ``None``: the start's verdict stands)."""
     jax.block_until_ready(result)  # ``seconds`` is the wall time of the finished fit
     if mismatch is None:
         mismatch = depth is not None and _mismatched(result, depth)
+    scale = float(result.scale)
+    if (degenerate and simpler is not None and bool(result.converged) and not mismatch
+            and np.isfinite(scale) and scale > 0 and simpler > SIMPLER_LIFT * scale):
+        degenerate = False
     flags = np.asarray(result.flags) | (FLAG_DEGENERATE_START if degenerate else 0) | (FLAG_MISMATCH if mismatch else 0)
     result = eqx.tree_at(
         lambda r: (r.flags, r.converged, r.seconds, r.inliers),
@@ -907,7 +932,7 @@ def fit(
     )
     if init is None:  # the core's program is made while the start is found (where not made yet)
         _prepare_core(*run.args, **run.keywords)
-    start, degenerate = _start(sampled, normals, nvalid, model, k_init, init)
+    start, degenerate, simpler = _start(sampled, normals, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, depth.dtype), start)
     result = run(start)
     image = depth if depth.ndim >= 2 else None
@@ -934,7 +959,8 @@ def fit(
     if init is None:  # an automatic start: on a short arc, three more; on a small scan, one more
         result = _other_basins(result, points.reshape(-1, 3), fit_valid.reshape(-1), run)
         result = _thinner_refit(result, fit_valid.reshape(-1), run)
-    return _finish(result, degenerate, start_time, depth.shape, image, mismatch if result is checked else None)
+    return _finish(result, degenerate, start_time, depth.shape, image, mismatch if result is checked else None,
+                   simpler)
 
 
 def fit_points(
@@ -999,7 +1025,7 @@ def fit_points(
             sample, sampled, nrm, nvalid = _cloud_sample(pts, valid, normals)
     key = _key(key)
     k_init, k_fit = jax.random.split(key)
-    start, degenerate = _start(sampled, nrm, nvalid, model, k_init, init)
+    start, degenerate, _ = _start(sampled, nrm, nvalid, model, k_init, init)
     start = jax.tree.map(lambda x: jnp.asarray(x, pts.dtype), start)
     result = _run_core(
         (np.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale, devices,
