@@ -753,7 +753,8 @@ def _refit_with_plane(result: FitResult, degenerate, sample, valid, run, model, 
 # every key, sections of r1 / R 0.99 with residuals of a quarter of R, yet
 # fits within 0.02% of the truth, their noise a fifth of the simpler
 # shapes', flagged all the same.) A fitted plane, sphere or cylinder has the
-# noise of the simpler shape that fits it, so keeps the verdict.
+# noise of the simpler shape that fits it, so keeps the verdict. Images only
+# (flat rays have no mismatch test).
 SIMPLER_LIFT = 3.0
 
 
@@ -959,8 +960,10 @@ def fit(
     if init is None:  # an automatic start: on a short arc, three more; on a small scan, one more
         result = _other_basins(result, points.reshape(-1, 3), fit_valid.reshape(-1), run)
         result = _thinner_refit(result, fit_valid.reshape(-1), run)
+    # (The start's verdict can be withdrawn only where the mismatch test can
+    # say that the fit explains the data: images.)
     return _finish(result, degenerate, start_time, depth.shape, image, mismatch if result is checked else None,
-                   simpler)
+                   simpler if image is not None else None)
 
 
 def fit_points(
