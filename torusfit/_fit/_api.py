@@ -581,21 +581,28 @@ THIN_REFIT = 0.9
 def _thinner_refit(result: FitResult, valid, run) -> FitResult:
     """``result``, or the fit from its torus with both tube radii scaled by
     :data:`THIN_REFIT` where ``valid`` (flat: the fitted measurements) holds
-    at most :data:`THIN_REFIT_MAX` and that fit converges at a
-    :func:`_robust_cost` lower by more than :data:`AMBIGUOUS_CHI2` (a
-    likelihood-ratio test at 1%: the refit does not move a fit among minima
-    that explain the data equally well). ``run(start)`` fits from a start."""
+    at most :data:`THIN_REFIT_MAX` and that fit is :func:`_clearly_better`.
+    ``run(start)`` fits from a start."""
     torus = result.torus
     n_valid = int(np.sum(valid))
     if n_valid > THIN_REFIT_MAX or not all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(torus)):
         return result
     start = Torus(torus.center, torus.axis, torus.R, THIN_REFIT * torus.r1, THIN_REFIT * torus.r2)
     refit = run(jax.tree.map(lambda x: jnp.asarray(x, np.asarray(torus.R).dtype), start))
-    scale = min(float(result.scale), float(refit.scale))
-    if not (bool(refit.converged) and np.isfinite(scale) and scale > 0):
-        return result
-    gain = _robust_cost(result, scale, n_valid) - _robust_cost(refit, scale, n_valid)
-    return refit if gain > AMBIGUOUS_CHI2[len(result.names)] else result
+    return refit if _clearly_better(refit, result, n_valid) else result
+
+
+def _clearly_better(new: FitResult, old: FitResult, n_valid: int) -> bool:
+    """Whether ``new`` converged at a :func:`_robust_cost` (at the smaller of
+    the two noise scales, over ``n_valid`` measurements) lower than ``old``'s
+    by more than :data:`AMBIGUOUS_CHI2`: a likelihood-ratio test at 1%, so that
+    a refit does not move a fit among minima that explain the data equally
+    well."""
+    scale = min(float(old.scale), float(new.scale))
+    if not (bool(new.converged) and np.isfinite(scale) and scale > 0):
+        return False
+    gain = _robust_cost(old, scale, n_valid) - _robust_cost(new, scale, n_valid)
+    return gain > AMBIGUOUS_CHI2[len(old.names)]
 
 
 # A fit whose residual scale exceeds this many times the depth noise seen
@@ -727,22 +734,17 @@ def _refit_with_plane(result: FitResult, degenerate, sample, valid, run, model, 
     from ``result``'s end, as ``(result, degenerate)``; with ``sample``
     (:func:`initial_guess`'s points, normals and mask on all the returns;
     ``None`` after a given start) also from a fresh automatic start, the two
-    fits from one thread per core at once, the fresh one kept where it
-    converges at a :func:`_robust_cost` lower by more than
-    :data:`AMBIGUOUS_CHI2` (as :func:`_thinner_refit`: not a move among
-    minima that explain the data equally well; see :data:`PLANE_EXPLAINED`).
-    ``run(start)`` fits from a start."""
+    fits from one thread per core at once, the fresh one kept where it is
+    :func:`_clearly_better` (see :data:`PLANE_EXPLAINED`). ``run(start)``
+    fits from a start."""
     if sample is None:
         return run(result.torus), degenerate
     guess, info = initial_guess(*sample, model=model, key=key)
     dtype = np.asarray(result.torus.R).dtype
     refit, fresh = map_in_threads(run, [result.torus, jax.tree.map(lambda x: jnp.asarray(x, dtype), guess)])
-    scale = min(float(refit.scale), float(fresh.scale))
-    if not (bool(fresh.converged) and np.isfinite(scale) and scale > 0):
-        return refit, degenerate
-    n_valid = int(np.sum(valid))
-    gain = _robust_cost(refit, scale, n_valid) - _robust_cost(fresh, scale, n_valid)
-    return (fresh, bool(info.degenerate)) if gain > AMBIGUOUS_CHI2[len(result.names)] else (refit, degenerate)
+    if _clearly_better(fresh, refit, int(np.sum(valid))):
+        return fresh, bool(info.degenerate)
+    return refit, degenerate
 
 
 # A degenerate start's verdict (a plane, sphere or cylinder fits the sample
