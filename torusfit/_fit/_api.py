@@ -27,7 +27,8 @@ from ._init import initial_guess
 from ._normals import normals_at_pixels, normals_from_depth, normals_from_points
 from ._planes import plane_pixels
 from ._residuals import LOSSES, depth_residuals
-from ._result import FLAG_AMBIGUOUS, FLAG_DEGENERATE_START, FLAG_MISMATCH, FitResult
+from ._result import FLAG_AMBIGUOUS, FLAG_DEGENERATE_START, FLAG_MISMATCH, FLAG_NOT_CIRCULAR, FitResult
+from ._section import SECTION_Z, section_test
 from ._solve import BACKENDS, MIN_VALID, REJECT, SOLVERS, fit_core
 
 MODELS = ("circular", "elliptical")
@@ -761,12 +762,15 @@ SIMPLER_LIFT = 3.0
 
 
 def _finish(result: FitResult, degenerate, start_time, shape, depth=None, mismatch=None,
-            simpler=None) -> FitResult:
-    """The result with the start's and the mismatch check's verdicts folded
-    in; ``mismatch`` is :func:`_mismatched` of this result against the images
-    ``depth`` where already known (``None``: checked here); ``simpler`` is
-    the simpler shapes' robust residual on the start's sample (see
-    :data:`SIMPLER_LIFT`; ``None``: the start's verdict stands)."""
+            simpler=None, section=None) -> FitResult:
+    """The result with the start's, the mismatch check's and the section
+    test's verdicts folded in; ``mismatch`` is :func:`_mismatched` of this
+    result against the images ``depth`` where already known (``None``:
+    checked here); ``simpler`` is the simpler shapes' robust residual on the
+    start's sample (see :data:`SIMPLER_LIFT`; ``None``: the start's verdict
+    stands); ``section``, ``(points, directions, usable)`` (flat; the
+    directions ``None`` for distances, ``usable`` ``None`` for all), is what
+    a converged circular fit's :func:`section_test` reads (``None``: no test)."""
     jax.block_until_ready(result)  # ``seconds`` is the wall time of the finished fit
     if mismatch is None:
         mismatch = depth is not None and _mismatched(result, depth)
@@ -775,18 +779,27 @@ def _finish(result: FitResult, degenerate, start_time, shape, depth=None, mismat
             and np.isfinite(scale) and scale > 0 and simpler > SIMPLER_LIFT * scale):
         degenerate = False
     flags = np.asarray(result.flags) | (FLAG_DEGENERATE_START if degenerate else 0) | (FLAG_MISMATCH if mismatch else 0)
+    converged = bool(result.converged) and not degenerate and not mismatch
+    detail = ""
+    if section is not None and converged and result.model == "circular":
+        points, directions, usable = section
+        mask = np.asarray(result.inliers).reshape(-1)
+        z, ratio = section_test(result.torus, points, mask if usable is None else mask & usable, scale, directions)
+        if abs(z) > SECTION_Z:
+            flags, converged = flags | FLAG_NOT_CIRCULAR, False
+            detail = f" (one step of the elliptical model gives r2/r1 = {ratio:.3g}, {abs(z):.0f} standard errors from 1)"
     result = eqx.tree_at(
         lambda r: (r.flags, r.converged, r.seconds, r.inliers),
         result,
         (
             jnp.asarray(flags),
-            jnp.asarray(bool(result.converged) and not degenerate and not mismatch),
+            jnp.asarray(converged),
             jnp.asarray(time.perf_counter() - start_time, result.seconds.dtype),
             jnp.asarray(np.asarray(result.inliers).reshape(shape)),
         ),
     )
-    if not bool(result.converged):
-        warnings.warn(f"torusfit fit did not converge: {result.message}", FitWarning, stacklevel=3)
+    if not converged:
+        warnings.warn(f"torusfit fit did not converge: {result.message}{detail}", FitWarning, stacklevel=3)
     return result
 
 
@@ -871,7 +884,9 @@ def fit(
     Returns:
         A :class:`FitResult`, in the units of the input. If the fit does not
         converge (``result.converged`` False, with the reason in
-        ``result.message``) a :class:`FitWarning` is issued too.
+        ``result.message``) a :class:`FitWarning` is issued too; that
+        includes a circular fit whose residuals show an elliptical section
+        (:func:`torusfit._fit._section.section_test`).
 
     Raises:
         ValueError: bad options, mismatched shapes, all-NaN depth or fewer
@@ -964,8 +979,13 @@ def fit(
         result = _thinner_refit(result, fit_valid.reshape(-1), run)
     # (The start's verdict can be withdrawn only where the mismatch test can
     # say that the fit explains the data: images.)
+    # The section test leaves out the images' speckles (flying pixels).
+    if image is None:
+        usable = None
+    else:
+        usable = ~(speckle if speckle is not None else speckles(depth, all_valid)).reshape(-1)
     return _finish(result, degenerate, start_time, depth.shape, image, mismatch if result is checked else None,
-                   simpler if image is not None else None)
+                   simpler if image is not None else None, (points.reshape(-1, 3), flat[1], usable))
 
 
 def fit_points(
@@ -995,7 +1015,9 @@ def fit_points(
 
     Returns:
         A :class:`FitResult`; the axis sign is the one whose largest
-        component is positive (there is no camera to face).
+        component is positive (there is no camera to face). A circular fit
+        whose distances show an elliptical section is flagged as in
+        :func:`fit`.
 
     Raises:
         ValueError: points not ``(N, 3)``, fewer than 50 finite points,
@@ -1036,7 +1058,7 @@ def fit_points(
         (np.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale, devices,
         kind="points", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
-    return _finish(result, degenerate, start_time, valid.shape)
+    return _finish(result, degenerate, start_time, valid.shape, section=(pts, None, None))
 
 
 def fit_scan(scan, **kwargs) -> FitResult:

@@ -18,6 +18,7 @@ FLAG_FEW_INLIERS = 8
 FLAG_NOT_FINITE = 16
 FLAG_MISMATCH = 32
 FLAG_AMBIGUOUS = 64
+FLAG_NOT_CIRCULAR = 128
 _FLAG_MESSAGES = {
     FLAG_TOO_FEW: "fewer than 50 valid measurements",
     FLAG_DEGENERATE_START: "the data does not look like a torus (the automatic start is degenerate)",
@@ -31,6 +32,10 @@ _FLAG_MESSAGES = {
     FLAG_AMBIGUOUS: (
         "another minimum far from this one fits the data about as well (a short arc of the ring): "
         "the parameters are ambiguous and the standard errors understate their uncertainty"
+    ),
+    FLAG_NOT_CIRCULAR: (
+        "the section is not circular: the residuals reject r1 == r2 by a score test (more than 6 standard "
+        "errors), so the circular fit and its standard errors are off: fit with model='elliptical'"
     ),
 }
 
