@@ -41,8 +41,8 @@ gave circular donuts and elbows ``|z|`` up to 80. Measured at stop 48 on
 circular truths: 25 scans of each circular family of the fitting benchmark,
 30 of each of ``data_synth``'s ``random`` (its circular truths), ``donut``
 and ``pipe_elbow`` presets and 30 full elbows from seed 81000 gave ``|z|``
-at most 4.0 (full elbow 81007: a fifth of its returns outliers), RMS 1.05
-over 63 Gaussian and segment scans. The ``random`` preset's elliptical
+at most 4.2 (full elbows 81028 and 81007, a fifth of their returns
+outliers), RMS 0.8-1.2 per family (1.75 for the full elbows). The ``random`` preset's elliptical
 truths gave 7-42 where the circular fit's ``r`` was 6-104% off (and 4.0
 for a segment of 278 returns, ``r2/r1`` 0.83, its ``r2`` 30% off), the
 first twelve ``tyre`` scans (``r2/r1`` 1.3-1.8) 10-69.
