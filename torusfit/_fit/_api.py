@@ -768,9 +768,9 @@ def _finish(result: FitResult, degenerate, start_time, shape, depth=None, mismat
     result against the images ``depth`` where already known (``None``:
     checked here); ``simpler`` is the simpler shapes' robust residual on the
     start's sample (see :data:`SIMPLER_LIFT`; ``None``: the start's verdict
-    stands); ``section``, ``(points, directions, usable)`` (flat; the
-    directions ``None`` for distances, ``usable`` ``None`` for all), is what
-    a converged circular fit's :func:`section_test` reads (``None``: no test)."""
+    stands); ``section``, ``(points, directions)`` (flat; the directions
+    ``None`` for distances), is what a converged circular fit's
+    :func:`section_test` reads (``None``: no test)."""
     jax.block_until_ready(result)  # ``seconds`` is the wall time of the finished fit
     if mismatch is None:
         mismatch = depth is not None and _mismatched(result, depth)
@@ -782,9 +782,8 @@ def _finish(result: FitResult, degenerate, start_time, shape, depth=None, mismat
     converged = bool(result.converged) and not degenerate and not mismatch
     detail = ""
     if section is not None and converged and result.model == "circular":
-        points, directions, usable = section
-        mask = np.asarray(result.inliers).reshape(-1)
-        z, ratio = section_test(result.torus, points, mask if usable is None else mask & usable, scale, directions)
+        points, directions = section
+        z, ratio = section_test(result.torus, points, np.asarray(result.inliers).reshape(-1), scale, directions)
         if abs(z) > SECTION_Z:
             flags, converged = flags | FLAG_NOT_CIRCULAR, False
             detail = f" (one step of the elliptical model gives r2/r1 = {ratio:.3g}, {abs(z):.0f} standard errors from 1)"
@@ -979,13 +978,8 @@ def fit(
         result = _thinner_refit(result, fit_valid.reshape(-1), run)
     # (The start's verdict can be withdrawn only where the mismatch test can
     # say that the fit explains the data: images.)
-    # The section test leaves out the images' speckles (flying pixels).
-    if image is None:
-        usable = None
-    else:
-        usable = ~(speckle if speckle is not None else speckles(depth, all_valid)).reshape(-1)
     return _finish(result, degenerate, start_time, depth.shape, image, mismatch if result is checked else None,
-                   simpler if image is not None else None, (points.reshape(-1, 3), flat[1], usable))
+                   simpler if image is not None else None, (points.reshape(-1, 3), flat[1]))
 
 
 def fit_points(
@@ -1058,7 +1052,7 @@ def fit_points(
         (np.where(valid[:, None], pts, 0),), valid, start, k_fit, loss_scale, devices,
         kind="points", model=model, loss=loss, solver=solver, backend=backend, max_steps=max_steps,
     )
-    return _finish(result, degenerate, start_time, valid.shape, section=(pts, None, None))
+    return _finish(result, degenerate, start_time, valid.shape, section=(pts, None))
 
 
 def fit_scan(scan, **kwargs) -> FitResult:

@@ -32,20 +32,21 @@ axis (a rotation about the centre), ``cos(phi)`` for ``R``, ``1`` for
 ``A``). For point clouds (:func:`torusfit.fit_points`) the residual is ``g``
 itself.
 
-Two kinds of rows are left out, where the first-order residual does not
-hold: rays within 60 degrees of grazing the surface (``|cos| < 0.5`` of
-the incidence: the silhouette, where flying pixels sit and the depth is a
-non-linear function of the parameters), and the images' speckles
-(:func:`torusfit._fit._api.speckles`); without them left out, flying pixels
-gave circular donuts and elbows ``|z|`` up to 80. Measured at stop 48 on
-circular truths: 25 scans of each circular family of the fitting benchmark,
-30 of each of ``data_synth``'s ``random`` (its circular truths), ``donut``
-and ``pipe_elbow`` presets and 30 full elbows from seed 81000 gave ``|z|``
-at most 4.2 (full elbows 81028 and 81007, a fifth of their returns
-outliers), RMS 0.8-1.2 per family (1.75 for the full elbows). The ``random`` preset's elliptical
-truths gave 7-42 where the circular fit's ``r`` was 6-104% off (and 4.0
-for a segment of 278 returns, ``r2/r1`` 0.83, its ``r2`` 30% off), the
-first twelve ``tyre`` scans (``r2/r1`` 1.3-1.8) 10-69.
+Rays within 60 degrees of grazing the surface (``|cos| < 0.5`` of the
+incidence) are left out: at the silhouette the depth is not linear in the
+parameters, and flying pixels sit there. The rest is Cauchy's to weigh:
+with the least-squares score at the fit's scale, flying pixels gave
+circular donuts ``|z|`` up to 80; with this one, leaving the images'
+speckles out as well changed no verdict. Measured at stop 48 on circular
+truths: 25 scans of each circular family of the fitting benchmark (point
+clouds included) gave ``|z|`` at most 3.2 (RMS 1.0-1.3 per family), 30
+full elbows from seed 81000 4.1 (RMS 1.9: a fifth of their returns
+outliers), and 30 each of ``data_synth``'s ``donut``, ``o_ring`` and
+``random`` (its circular truths) presets 2.9; ``pipe_elbow`` 101 gave 5.6,
+its circular fit itself 9% off in ``r``. Elliptical truths: the ``random``
+preset's 7.7-42 (where the circular fit's ``r`` was 6-104% off) but 4.1
+for a segment of 250 usable rows (``r2/r1`` 0.83, ``r2`` 30% off), every
+one of 30 ``tyre`` scans (``r2/r1`` 1.3-1.8) 8.4-59.
 """
 
 from __future__ import annotations
