@@ -135,18 +135,48 @@ def test_not_a_torus_is_not_a_confident_fit():
 
 
 @pytest.mark.xdist_group("float32-elliptical-120x90")  # with test_planes' 160x120 elliptical scan
-def test_a_tall_section_fitted_from_a_degenerate_start_is_not_flagged():
-    # data_synth's elliptical scan 82, a tube 2.2 times as tall as wide:
-    # every automatic start is degenerate (a section of r1 / R 0.99, where a
-    # plane, sphere or cylinder fits the sample 50 times better), yet the fit
-    # from there reaches the truth, its noise a fifth of the simpler shapes'
-    # residual: the start's verdict is withdrawn.
+def test_a_tall_sections_automatic_fit_reaches_the_truth():
+    # data_synth's elliptical scan 62, a tube 2.4 times as tall as wide
+    # (1,846 returns): polished from their circular sections, the start's
+    # hypotheses all became sections of r1 / R 0.99, degenerate, and the fit
+    # from there was 88 degrees off. The start polishes the sections'
+    # ellipses as well.
+    scan = data_synth.synth("elliptical", seed=62)
+    o, d = (np.asarray(x, np.float32) for x in scan.rays())
+    res = torusfit.fit(o, d, np.asarray(scan.depth, np.float32), model="elliptical")
+    assert bool(res.converged), res.message
+    err = data_synth.errors(res.torus, scan.truth)
+    assert err["center"] < 1e-3 and err["axis"] < 0.1 and max(abs(err[k]) for k in ("R", "r1", "r2")) < 5e-3, err
+
+
+@pytest.mark.xdist_group("float32-elliptical-120x90")
+def test_a_degenerate_starts_verdict_is_withdrawn_where_the_fit_explains_the_data(monkeypatch):
+    # data_synth's elliptical scan 82 (a tube 2.2 times as tall as wide),
+    # its start marked degenerate, as every start of such tubes was before
+    # the start polished ellipses: the fit reaches the truth, its noise a
+    # fifth of the simpler shapes' residual, and the verdict is withdrawn
+    # (fit's SIMPLER_LIFT; test_a_cylinder_is_not_a_confident_fit is the
+    # other side).
+    from torusfit._fit import _api
+
+    start = _api._start
+
+    def degenerate(*args, **kwargs):
+        torus, _, simpler = start(*args, **kwargs)
+        return torus, True, simpler
+
+    monkeypatch.setattr(_api, "_start", degenerate)
     scan = data_synth.synth("elliptical", seed=82)
     o, d = (np.asarray(x, np.float32) for x in scan.rays())
     res = torusfit.fit(o, d, np.asarray(scan.depth, np.float32), model="elliptical")
     err = data_synth.errors(res.torus, scan.truth)
     assert err["center"] < 1e-3 and max(abs(err[k]) for k in ("R", "r1", "r2")) < 5e-3, err
     assert bool(res.converged), res.message
+    monkeypatch.setattr(_api, "SIMPLER_LIFT", math.inf)  # no withdrawal: flagged
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torusfit.FitWarning)
+        res = torusfit.fit(o, d, np.asarray(scan.depth, np.float32), model="elliptical")
+    assert not bool(res.converged) and "the automatic start is degenerate" in res.message
 
 
 def test_a_cylinder_is_not_a_confident_fit():

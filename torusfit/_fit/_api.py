@@ -753,9 +753,10 @@ def _refit_with_plane(result: FitResult, degenerate, sample, valid, run, model, 
 # explains the data and its noise scale is below the simpler shapes' robust
 # residual by this factor: the data are then no such shape, only the start
 # was poor. (Tall sections, r2 / r1 above 2, gave degenerate starts from
-# every key, sections of r1 / R 0.99 with residuals of a quarter of R, yet
-# fits within 0.02% of the truth, their noise a fifth of the simpler
-# shapes', flagged all the same.) A fitted plane, sphere or cylinder has the
+# every key until the start polished ellipses too (stop 48), sections of
+# r1 / R 0.99 with residuals of a quarter of R, yet fits within 0.02% of
+# the truth, their noise a fifth of the simpler shapes', flagged all the
+# same.) A fitted plane, sphere or cylinder has the
 # noise of the simpler shape that fits it, so keeps the verdict. Images only
 # (flat rays have no mismatch test).
 SIMPLER_LIFT = 3.0

@@ -33,11 +33,12 @@
    to up to half outliers), and the best is kept.
 5. **Polish.** A few damped, Cauchy-reweighted Gauss-Newton steps on the
    geometric distance with the chosen model: 7 parameters circular, 8
-   elliptical (``r1`` radial, ``r2`` axial; started from the hypothesis's
-   circle, polished as a circle first: a partly seen section's radial
-   semi-axis trades off against ``R``, and the circle is the better
-   conditioned start; the residual is the first-order (Sampson) distance,
-   exact on the surface). The parameters are local: the shift of the spine point nearest
+   elliptical (``r1`` radial, ``r2`` axial; the best few hypotheses are
+   polished from their circles, and for the elliptical model from their
+   sections' ellipses too, the best of all kept: a partly seen section's
+   radial semi-axis trades off against ``R``, and the circle is the better
+   conditioned start, but a tube twice as tall as wide is no circle; the
+   residual is the first-order (Sampson) distance, exact on the surface). The parameters are local: the shift of the spine point nearest
    the data, the axis tilt, the ring's curvature ``1/R`` and the tube radii.
    In (centre, ``R``) a short visible arc makes the problem so curved that
    full steps overshoot by far and damped ones crawl.
@@ -553,9 +554,9 @@ def _core(
     d = _circle_distance(rho, y, R[:, None], h[:, None], r[:, None])
     if elliptical:
         # Scored with the section's ellipse, weighted as the circle fit left
-        # the points; but polished from the circle: the radial semi-axis of a
-        # partly seen section trades off against R, and the circle is the
-        # better-conditioned start.
+        # the points; the best are polished from the circle (the radial
+        # semi-axis of a partly seen section trades off against R, and the
+        # circle is the better-conditioned start) and from the ellipse.
         sigma = jnp.maximum(1.4826 * _weighted_median(jnp.abs(d), wh[None]), 1e-6)
         Re, he, r1, r2 = _ellipse_fit(rho, y, wh[None] * _cauchy(d, 2.385 * sigma[:, None]), R, h, r)
         d = _ellipse_sampson(rho, y, Re[:, None], he[:, None], r1[:, None], r2[:, None])
@@ -567,6 +568,11 @@ def _core(
     k = min(n_refine, score.shape[0])
     _, top = jax.lax.top_k(-score, k)
     cand = Torus(q[top] + h[top, None] * a[top], a[top], R[top], r[top], r[top])
+    if elliptical:
+        # ... and from the section's ellipse too: a tube twice as tall as
+        # wide is no circle, and polished from one it stays a fat ring.
+        ell = Torus(q[top] + he[top, None] * a[top], a[top], Re[top], r1[top], r2[top])
+        cand = jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), cand, ell)
     cand = jax.vmap(lambda t: _polish(t, Xh, wh, 3, elliptical))(cand)
     e_c = jax.vmap(lambda t: _distance(t, Xh, elliptical))(cand)
     score_c = _weighted_median(jnp.abs(e_c), wh[None])
