@@ -170,6 +170,38 @@ def test_traced_calls_and_broken_files_fall_back_to_jit(cache_dir):
     assert path.read_bytes() != b"not a program"  # replaced by a good one
 
 
+def test_a_stored_program_that_fails_when_it_first_runs_is_compiled_anew(cache_dir, monkeypatch):
+    """A program that loads from the store but fails when it first runs (as
+    one did once in a new process: a fusion's function "not found") warns,
+    gives the jitted results, and is replaced in the store by one compiled
+    here."""
+    ref, _ = StoredProgram(_model, "model", ("power",))(*_args(), power=2)
+    (path,) = (cache_dir / "torusfit-programs").glob("model-*.pkl")
+    path.write_bytes(path.read_bytes())  # (a new modification time)
+    before = path.stat().st_mtime_ns
+    fresh = StoredProgram(_model, "model", ("power",))
+    read = fresh._read
+
+    def broken(directory, key):
+        program = read(directory, key)
+        if program is not None:
+            def fail(*flat):
+                raise jax.errors.JaxRuntimeError("NOT_FOUND: Function bitcast_concatenate_fusion.2 not found")
+            program.call = fail
+        return program
+
+    monkeypatch.setattr(fresh, "_read", broken)
+    with pytest.warns(RuntimeWarning, match="stored program model did not run here"):
+        out, _ = fresh(*_args(), power=2)
+    np.testing.assert_array_equal(out["y"], ref["y"])
+    (path,) = (cache_dir / "torusfit-programs").glob("model-*.pkl")
+    assert path.stat().st_mtime_ns != before  # written again
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the new one runs, silently
+        again, _ = StoredProgram(_model, "model", ("power",))(*_args(), power=2)
+    np.testing.assert_array_equal(again["y"], ref["y"])
+
+
 def test_option_errors_reach_the_caller(cache_dir):
     def checked(x, *, n):
         if n < 0:

@@ -29,7 +29,9 @@ calls whose arguments are all concrete arrays, in a process with a single
 device, use the store; calls under a transformation (``jit``, ``vmap``,
 ``grad``), or where there are several devices, go straight to the jitted
 function. Any failure to compile, write or read a stored program falls back
-to the jitted function (a broken file is replaced on the next call).
+to the jitted function (a broken file is replaced on the next call); a
+program read from the store is waited for when it first runs, and one that
+fails there is compiled anew (with a warning) and replaces the file.
 """
 
 from __future__ import annotations
@@ -170,9 +172,11 @@ def _flat_trees(n_in: int, n_out: int):
 class _Program:
     """One compiled program (made here or loaded from disk), ready to call on flat arrays."""
 
-    def __init__(self, compiled: jax.stages.Compiled, template):
+    def __init__(self, compiled: jax.stages.Compiled, template, read: bool = False):
         self.call = compiled
         self.out_tree = jax.tree.structure(template)
+        # Read from the store and not yet run in this process (see __call__).
+        self.unproven = read
 
 
 def _write(path: Path, payload: bytes) -> None:
@@ -272,10 +276,27 @@ class StoredProgram:
         flat = [jax.random.key_data(x) if k else x for x, k in zip(leaves, key_flags)]
         try:
             out = program.call(*flat)
+            if program.unproven:
+                # A program read from the store runs here for the first time:
+                # its results are waited for, so that one that loads but does
+                # not run (seen once, in a test's new process: "NOT_FOUND:
+                # Function bitcast_concatenate_fusion.2 not found") is
+                # replaced here rather than failing the caller later.
+                jax.block_until_ready(out)
+                program.unproven = False
         except (TypeError, ValueError):  # a program that does not fit these arguments after all
             self._failed.add(key)
             self._loaded.pop(key, None)
             return self._jit(*args, **kwargs, **static)
+        except jax.errors.JaxRuntimeError as err:
+            if not program.unproven:
+                raise
+            warnings.warn(f"torusfit: stored program {self._name} did not run here ({err}); compiling it anew",
+                          RuntimeWarning, stacklevel=2)
+            with self._making:
+                self._loaded.pop(key, None)
+                self._path(directory, key).unlink(missing_ok=True)
+            return self(*args, **kwargs, **static)
         return jax.tree.unflatten(program.out_tree, out)
 
     def ready(self, *args, background: bool = False, **kwargs) -> threading.Thread | None:
@@ -403,7 +424,7 @@ class StoredProgram:
             _lapack_ready()
             compiled = serialize_executable.deserialize_and_load(
                 stored["executable"], in_tree, out_tree, execution_devices=jax.local_devices()[:1])
-            program = _Program(compiled, stored["template"])
+            program = _Program(compiled, stored["template"], read=True)
         except Exception:  # noqa: BLE001 - missing, truncated or foreign
             return None
         try:
