@@ -11,11 +11,14 @@ from a pool of one thread per core.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
+import functools
 import os
 import threading
 from collections.abc import Callable, Sequence
 
 import jax
+from threadpoolctl import ThreadpoolController
 
 _PREFIX = "torusfit-worker"
 _LOCK = threading.Lock()
@@ -64,3 +67,52 @@ def map_in_threads(fn: Callable, items: Sequence) -> list:
         return [fn(x) for x in items]
     futures = [submit(k, fn, x) for x in items]
     return [f.result() for f in futures]
+
+
+_BLAS: list = [None]  # the ThreadpoolController, made at the first one_blas_thread
+_BLAS_LOCK = threading.Lock()
+_BLAS_HELD: list = [0, None]  # main-thread callers inside one_blas_thread, and the limiter to undo
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """The BLAS libraries of NumPy and of SciPy (whose LAPACK jaxlib's CPU
+    kernels call: the fit's QR, SVD, eigh and Cholesky) run in the calling
+    thread alone while the main thread is inside (reentrant; the process's
+    own settings come back when it leaves). OpenBLAS's worker threads spin
+    after each call, and on a CPU that takes cores from XLA's programs: over
+    20 clean 160x120 scans on 2 cores a fit took 0.040 s with two OpenBLAS
+    threads and 0.028 s with one, its worker threads having spun for 5.4 s
+    of CPU time in the 80 fits (stop 48). Other threads change nothing
+    (OpenBLAS 0.3.31 ignored a limit set from one, measured at stop 48):
+    ``fit_many`` holds it in the calling thread while its workers fit."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    with _BLAS_LOCK:
+        if _BLAS_HELD[0] == 0:
+            if _BLAS[0] is None:
+                import scipy.linalg.cython_lapack  # noqa: F401 - loads SciPy's OpenBLAS, which jaxlib calls
+
+                _BLAS[0] = ThreadpoolController()
+            _BLAS_HELD[1] = _BLAS[0].limit(limits=1, user_api="blas")
+        _BLAS_HELD[0] += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _BLAS_HELD[0] -= 1
+            if _BLAS_HELD[0] == 0:
+                _BLAS_HELD[1].restore_original_limits()
+                _BLAS_HELD[1] = None
+
+
+def blas_in_caller(fn: Callable) -> Callable:
+    """``fn`` run inside :func:`one_blas_thread`."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with one_blas_thread():
+            return fn(*args, **kwargs)
+
+    return wrapper

@@ -20,7 +20,7 @@ import numpy as np
 from .._arrays import float_dtype
 from .._intersect import _bucket as _ray_bucket
 from .._sharding import padded_size, ray_mesh, shard_rays
-from .._threads import map_in_threads
+from .._threads import blas_in_caller, map_in_threads
 from .._programs import stored_jit
 from .._torus import Torus
 from ._init import initial_guess
@@ -803,6 +803,7 @@ def _finish(result: FitResult, degenerate, start_time, shape, depth=None, mismat
     return result
 
 
+@blas_in_caller
 def fit(
     origins,
     directions,
@@ -983,6 +984,7 @@ def fit(
                    simpler if image is not None else None, (points.reshape(-1, 3), flat[1]))
 
 
+@blas_in_caller
 def fit_points(
     points,
     normals=None,
@@ -1065,6 +1067,7 @@ def fit_scan(scan, **kwargs) -> FitResult:
     return fit(o, d, scan.depth, **kwargs)
 
 
+@blas_in_caller
 def fit_many(origins, directions, depth, **kwargs) -> list[FitResult]:
     """Fit several separate scans (the leading axis of each argument), one
     :class:`FitResult` each, in order, with :func:`fit`'s keyword arguments.
