@@ -69,9 +69,15 @@ def map_in_threads(fn: Callable, items: Sequence) -> list:
     return [f.result() for f in futures]
 
 
-_BLAS: list = [None]  # the ThreadpoolController, made at the first one_blas_thread
-_BLAS_LOCK = threading.Lock()
-_BLAS_HELD: list = [0, None]  # main-thread callers inside one_blas_thread, and the limiter to undo
+# Main-thread callers inside one_blas_thread, and the limiter that undoes it.
+_BLAS_HELD: list = [0, None]
+
+
+@functools.cache
+def _blas() -> ThreadpoolController:
+    import scipy.linalg.cython_lapack  # noqa: F401 - loads SciPy's OpenBLAS, which jaxlib calls
+
+    return ThreadpoolController()
 
 
 @contextlib.contextmanager
@@ -84,27 +90,22 @@ def one_blas_thread():
     20 clean 160x120 scans on 2 cores a fit took 0.040 s with two OpenBLAS
     threads and 0.028 s with one, its worker threads having spun for 5.4 s
     of CPU time in the 80 fits (stop 48). Other threads change nothing
-    (OpenBLAS 0.3.31 ignored a limit set from one, measured at stop 48):
-    ``fit_many`` holds it in the calling thread while its workers fit."""
+    (OpenBLAS 0.3.31 ignored a limit set from one, measured at stop 48), so
+    only the main thread touches the count: ``fit_many`` holds the limit
+    there while its workers fit."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    with _BLAS_LOCK:
-        if _BLAS_HELD[0] == 0:
-            if _BLAS[0] is None:
-                import scipy.linalg.cython_lapack  # noqa: F401 - loads SciPy's OpenBLAS, which jaxlib calls
-
-                _BLAS[0] = ThreadpoolController()
-            _BLAS_HELD[1] = _BLAS[0].limit(limits=1, user_api="blas")
-        _BLAS_HELD[0] += 1
+    if _BLAS_HELD[0] == 0:
+        _BLAS_HELD[1] = _blas().limit(limits=1, user_api="blas")
+    _BLAS_HELD[0] += 1
     try:
         yield
     finally:
-        with _BLAS_LOCK:
-            _BLAS_HELD[0] -= 1
-            if _BLAS_HELD[0] == 0:
-                _BLAS_HELD[1].restore_original_limits()
-                _BLAS_HELD[1] = None
+        _BLAS_HELD[0] -= 1
+        if _BLAS_HELD[0] == 0:
+            _BLAS_HELD[1].restore_original_limits()
+            _BLAS_HELD[1] = None
 
 
 def blas_in_caller(fn: Callable) -> Callable:

@@ -76,10 +76,13 @@ def section_test(torus, points, mask, scale, directions=None) -> tuple[float, fl
     residuals, ``None`` for distances (point clouds). ``(nan, nan)`` where
     the test cannot be made (too few rows, a section the data do not
     resolve)."""
+    if not (np.isfinite(scale) and scale > 0):
+        return math.nan, math.nan
     idx = np.flatnonzero(np.asarray(mask, bool).reshape(-1))
     if idx.size > SECTION_MAX_ROWS:
         idx = idx[:: -(-idx.size // SECTION_MAX_ROWS)]
-    P = np.asarray(points, np.float64).reshape(-1, 3)[idx]
+    # (The rows read, then widened: not all of a 640x480 scan's.)
+    P = np.asarray(points).reshape(-1, 3)[idx].astype(np.float64)
     C = np.asarray(torus.center, np.float64)
     A = np.asarray(torus.axis, np.float64)
     A = A / np.linalg.norm(A)
@@ -96,6 +99,8 @@ def section_test(torus, points, mask, scale, directions=None) -> tuple[float, fl
     n = c[:, None] * rho_hat + s[:, None] * A
     gap = dist - r
     foot = R * rho_hat + r * n  # the foot point relative to the centre
+    # (Any basis perpendicular to A spans the axis's two rotations; this is
+    # _params.tangent_basis's, in NumPy.)
     e1 = np.eye(3)[int(np.argmin(np.abs(A)))]
     e1 = e1 - (e1 @ A) * A
     e1 /= np.linalg.norm(e1)
@@ -105,13 +110,13 @@ def section_test(torus, points, mask, scale, directions=None) -> tuple[float, fl
     if directions is None:
         rows, resid = -v, gap
     else:
-        D = np.asarray(directions, np.float64).reshape(-1, 3)[idx]
+        D = np.asarray(directions).reshape(-1, 3)[idx].astype(np.float64)
         nd = np.einsum("ij,ij->i", n, D)
         ok &= np.abs(nd) >= SECTION_MIN_COS * np.sqrt(np.einsum("ij,ij->i", D, D))
         nd = np.where(ok, nd, 1.0)
         rows, resid = v / nd[:, None], -gap / nd
     rows, resid = rows[ok], resid[ok]
-    if resid.size < SECTION_MIN_ROWS or not (np.isfinite(scale) and scale > 0):
+    if resid.size < SECTION_MIN_ROWS:
         return math.nan, math.nan
     J, j = rows[:, :7], rows[:, 7]
     # Cauchy's weights at the fit's scale, as its loss has them; j and the
