@@ -386,13 +386,14 @@ def test_a_solve_returns_the_residuals_and_jacobian_at_its_solution(solver):
     data = (_components(points),)
     resid = functools.partial(point_residuals, circular=True)
     theta0 = _params.to_theta(start, False)
-    theta, status, steps, (J, r) = _solve._solve(
+    theta, status, steps, (J, r, modelled) = _solve._solve(
         theta0, start.axis, data, valid, valid, jnp.asarray(1.0), jnp.asarray(1.0), kind="points",
         elliptical=False, loss="linear", solver=solver, backend="optimistix", max_steps=100)
     assert int(status) == 0 and int(steps) > 2
     at = lambda th: resid(_params.from_theta(th, start.axis, False), *data, valid)  # noqa: E731
     np.testing.assert_allclose(np.asarray(r), np.asarray(at(theta)), rtol=0, atol=1e-13)
     np.testing.assert_allclose(np.asarray(J), np.asarray(jax.jacfwd(at)(theta)), rtol=0, atol=1e-11)
+    assert bool(jnp.all(modelled))  # every point has a model distance
 
 
 def test_grad_of_fitted_radius_wrt_depth_matches_finite_differences():
@@ -462,21 +463,21 @@ def test_the_reused_uncertainty_jacobian_differentiates_as_the_direct_one():
     # residuals keep it cheap; a float64 jacrev of a depth fit's standard
     # error of R matched central differences to 4e-5 at stop 33, which costs
     # a minute of compiling.)
-    from torusfit._fit._residuals import point_residuals
-    from torusfit._fit._solve import _report_jacobian, _report_jacobian_of
+    from torusfit._fit._solve import _report_jacobian, _report_jacobian_of, _residual_fn
 
-    resid = functools.partial(point_residuals, circular=True)
+    resid = _residual_fn("points", False)
     rng = np.random.default_rng(4)
     torus = Torus(jnp.array([0.1, -0.2, 3.0]), jnp.array([0.2, 0.1, 1.0]), jnp.asarray(0.5), jnp.asarray(0.12),
                   jnp.asarray(0.12))
     pts = (jnp.asarray(rng.normal(size=(64, 3)) * 0.3 + np.array([0.1, -0.2, 3.0])),)
     data = tuple(tuple(p[:, i] for i in range(3)) for p in pts)
     valid = jnp.asarray(rng.random(64) > 0.1)
-    J, r = _report_jacobian_of(resid, False, torus, data, valid)
+    J, r, _ = _report_jacobian_of(resid, False, torus, data, valid)
     d_torus = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=jnp.shape(x))), torus)
     d_data = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=jnp.shape(x))), data)
     reused = jax.jvp(lambda t, x: _report_jacobian(resid, False, t, x, valid, J, r), (torus, data), (d_torus, d_data))
-    direct = jax.jvp(lambda t, x: _report_jacobian_of(resid, False, t, x, valid), (torus, data), (d_torus, d_data))
+    direct = jax.jvp(lambda t, x: _report_jacobian_of(resid, False, t, x, valid)[:2], (torus, data),
+                     (d_torus, d_data))
     for a, b in zip(jax.tree.leaves(reused), jax.tree.leaves(direct)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
     # And the tangents are not those of the J, r handed in (which carry none).
@@ -745,14 +746,14 @@ def test_dense_jacobian_has_the_residuals_derivatives():
 
     def raw(u, args):
         x, mask, s = args
-        return jnp.sin(u[0] * x) + u[1] * x**2 * s
+        return jnp.sin(u[0] * x) + u[1] * x**2 * s, x < 0.9
 
     def finish(r, args):
         x, mask, s = args
         return jnp.where(mask, jnp.tanh(r) * s, 0.0)
 
     def f(u, args):
-        return finish(raw(u, args), args)
+        return finish(raw(u, args)[0], args)
 
     x = jnp.linspace(0.1, 1.0, 7)
     args = (x, x > 0.3, jnp.asarray(1.5))
@@ -770,12 +771,14 @@ def test_dense_jacobian_has_the_residuals_derivatives():
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
     # Only u has a tangent (the solver's case).
     np.testing.assert_allclose(jax.jacfwd(dense)(u, x, args[2]), jax.jacfwd(plain)(u, x, args[2]), rtol=1e-12)
-    # The auxiliary (J, r), in and out of a linearisation (as optimistix takes it).
+    # The auxiliary (J, r, modelled), in and out of a linearisation (as
+    # optimistix takes it).
     J_ref = np.stack([x * np.cos(u[0] * x), x**2 * 1.5], -1)
-    for (J, r) in (_dense_jacobian(raw, finish, u, args)[1],
-                   jax.linearize(lambda v: _dense_jacobian(raw, finish, v, args), u)[0][1]):
-        np.testing.assert_allclose(r, raw(u, args), rtol=1e-12)
+    for (J, r, modelled) in (_dense_jacobian(raw, finish, u, args)[1],
+                             jax.linearize(lambda v: _dense_jacobian(raw, finish, v, args), u)[0][1]):
+        np.testing.assert_allclose(r, raw(u, args)[0], rtol=1e-12)
         np.testing.assert_allclose(J, J_ref, rtol=1e-12)
+        np.testing.assert_array_equal(modelled, x < 0.9)
 
 
 def _fake_result(torus, rms, stderr, n_in=400):
@@ -976,6 +979,48 @@ def test_a_wrong_fit_that_takes_the_outliers_as_inliers_does_not_explain_the_dat
         assert _mismatched(fit, depth) == flagged, (ratio, MISMATCH_RATIO)
 
 
+# The benchmark's 160x120 Kinect scans fitted in float32 share the image's
+# normals and start programs on one worker.
+KINECT_160x120 = pytest.mark.xdist_group("float32-kinect-160x120")
+
+
+@KINECT_160x120
+def test_the_covariance_rests_on_the_rays_the_model_crosses():
+    # Elbow segment 172006 of the benchmark's fresh seeds (412 returns): its
+    # automatic fit leaves four inlier rays just missing the model, one of
+    # them grazing it with a residual near zero and a continuation row 15
+    # times longer than the others'. The covariance must be the measurement
+    # model's: the exact float64 Jacobian of the depth (the first crossing,
+    # through the intersector) over the inliers whose rays the fitted model
+    # crosses. With the grazing miss's row in it, axis_e2's standard error
+    # was 0.0018 rad against 0.011 (cy 0.00026 against 0.0015).
+    from torusfit._fit._params import from_report, report_vector
+    from torusfit._intersect import _components, first_crossing
+
+    scan = make_case("elbow segment", 172006).scan
+    o, d = (np.asarray(x, np.float32) for x in scan.rays())
+    depth = np.asarray(scan.depth, np.float32)
+    res = torusfit.fit(o, d, depth)
+    inl = np.asarray(res.inliers).reshape(-1)
+    o64, d64 = (np.asarray(x, np.float64).reshape(-1, 3)[inl] for x in (o, d))
+    z64 = np.asarray(depth, np.float64).reshape(-1)[inl]
+    torus = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), res.torus)
+    tube = float(min(torus.r1, torus.r2)) / np.linalg.norm(d64, axis=-1)
+    t_min = jnp.asarray(np.maximum(z64 - tube, 0))
+
+    def t_of(q):
+        return first_crossing(from_report(q, torus.axis, False), _components(jnp.asarray(o64)),
+                              _components(jnp.asarray(d64)), t_min=t_min)
+
+    q = report_vector(torus, False)
+    crossed = np.isfinite(np.asarray(t_of(q)))
+    assert 0 < np.sum(~crossed) < 10  # the case this test is about: inliers the model misses
+    J = np.asarray(jax.jacfwd(t_of)(q))[crossed]
+    reference = float(res.scale) * np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
+    np.testing.assert_allclose(np.asarray(res.stderr), reference, rtol=0.05)
+
+
+@KINECT_160x120
 def test_the_depth_noise_caps_a_starts_inflated_noise_scale(monkeypatch):
     # The benchmark's full pipe elbow 81007 (Kinect noise, flying pixels, a
     # fifth of the 2,019 returns outliers): its automatic start (r1 5% off)

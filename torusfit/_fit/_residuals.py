@@ -201,6 +201,20 @@ def depth_residuals(
     module docstring); zero where ``valid`` is False. The rays may come as
     x/y/z component arrays (``torusfit._intersect._components``), which XLA on CPU
     runs faster."""
+    return depth_residuals_and_hits(torus, origins, directions, depth, valid)[0]
+
+
+def depth_residuals_and_hits(
+    torus: Torus,
+    origins: Float[Array, "N 3"] | tuple,
+    directions: Float[Array, "N 3"] | tuple,
+    depth: Float[Array, " N"],
+    valid: Bool[Array, " N"],
+) -> tuple[Float[Array, " N"], Bool[Array, " N"]]:
+    """:func:`depth_residuals` and which valid rays the model crosses (where
+    the residual is ``t_model - depth``, not the continuation's): the
+    measurement model predicts a depth for those rays only, so only they
+    enter a fit's covariance."""
     o, d = _components(origins), _components(directions)
     t_safe = jnp.where(valid, depth, 1)
     o = tuple(jnp.where(valid, x, 0) for x in o)
@@ -242,7 +256,8 @@ def depth_residuals(
 
         miss_res, _ = jax.lax.scan(chunk, jnp.zeros_like(t_safe), order.reshape(4, m))
     r = jnp.where(hit, hit_res, miss_res)
-    return jnp.where(valid & jnp.isfinite(r), r, 0)
+    ok = valid & jnp.isfinite(r)
+    return jnp.where(ok, r, 0), ok & hit
 
 
 def _miss_residuals(torus: Torus, o, d, t_safe, inv_dn):

@@ -48,7 +48,7 @@ from .._programs import stored_jit
 from .._torus import Torus
 from . import _params
 from .._intersect import _components
-from ._residuals import depth_residuals, mad_scale, point_residuals, robust
+from ._residuals import depth_residuals_and_hits, mad_scale, point_residuals, robust
 from ._result import (
     FLAG_FEW_INLIERS,
     FLAG_ILL_CONDITIONED,
@@ -317,9 +317,16 @@ def _solver(name: str, dtype, settle_accepted: bool = False):
 
 
 def _residual_fn(kind: str, elliptical: bool):
+    """``resid(torus, *data, valid) -> (r, modelled)``: the raw residuals and
+    the measurements the model predicts (the rays it crosses; every valid
+    point), the rows of the covariance."""
     if kind == "depth":
-        return depth_residuals
-    return functools.partial(point_residuals, circular=not elliptical)
+        return depth_residuals_and_hits
+
+    def points(torus, p, valid):
+        return point_residuals(torus, p, valid, circular=not elliptical), valid
+
+    return points
 
 
 class _SolveArgs(NamedTuple):
@@ -340,7 +347,7 @@ class _SolveArgs(NamedTuple):
 
 def _raw_residuals(u, args, *, resid, elliptical):
     """The raw residuals of every valid measurement at the scaled step ``u``
-    (see :func:`_solve`)."""
+    (see :func:`_solve`), and which the model predicts (``_residual_fn``)."""
     dtype = jax.tree.leaves(args.data)[-1].dtype
     torus = _params.from_theta((args.theta0 + args.S * u).astype(dtype), args.axis0, elliptical)
     return resid(torus, *args.data, args.valid)
@@ -354,29 +361,41 @@ def _finish(r, args, *, loss):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
 def _dense_jacobian(raw, finish, u, args):
-    """``(finish(r), (J, r))`` with ``r = raw(u, args)`` and ``J`` its
-    Jacobian in ``u``; the linearisation in ``u`` is the dense ``(N, P)``
-    matrix ``finish'(r) J``, formed once, by ``jacfwd``, beside the value.
+    """``(finish(r), (J, r, modelled))`` with ``r, modelled = raw(u, args)``
+    and ``J`` the Jacobian of ``r`` in ``u``; the linearisation in ``u`` is
+    the dense ``(N, P)`` matrix ``finish'(r) J``, formed once, by ``jacfwd``,
+    beside the value.
 
     optimistix applies the linearisation of the residuals several times a
     step (the damped system's materialisation, the trust region's predicted
     reduction, the gradient by its transpose): with ``jax.linearize``'s
     function each of those is another pass through the intersector's
     derivative code (and another copy of it to compile); with the matrix
-    they are products with ``J``. ``(J, r)`` rides along as the solve's
-    auxiliary output, so the uncertainty at the solution reuses them rather
-    than compiling a third copy of the residuals' derivatives. Tangents of
+    they are products with ``J``. ``(J, r, modelled)`` rides along as the
+    solve's auxiliary output, so the uncertainty at the solution reuses them
+    rather than compiling a third copy of the residuals' derivatives. Tangents of
     ``args`` (the data, under ``jax.grad`` of a fit) take the ordinary
     forward-mode route; ``J``'s own tangent is zero (:func:`_report_jacobian`
     differentiates the uncertainty exactly)."""
-    J, r = jax.jacfwd(lambda v: (raw(v, args),) * 2, has_aux=True)(u)
-    return finish(r, args).astype(u.dtype), (J, r)
+    J, (r, modelled) = _jacobian(raw, u, args)
+    return finish(r, args).astype(u.dtype), (J, r, modelled)
+
+
+def _jacobian(raw, u, args):
+    """``J, (r, modelled)``: the Jacobian in ``u`` of ``raw``'s residuals,
+    beside its value."""
+
+    def value(v):
+        r, modelled = raw(v, args)
+        return r, (r, modelled)
+
+    return jax.jacfwd(value, has_aux=True)(u)
 
 
 def _dense_jacobian_jvp(raw, finish, primals, tangents):
     u, args = primals
     du, dargs = tangents
-    J, r = jax.jacfwd(lambda v: (raw(v, args),) * 2, has_aux=True)(u)
+    J, (r, modelled) = _jacobian(raw, u, args)
     # (optimistix sees the residuals in u's dtype, the default float one;
     # J and r stay in the data's.)
     f, slope = jax.jvp(lambda q: finish(q, args), (r,), (jnp.ones_like(r),))
@@ -387,10 +406,11 @@ def _dense_jacobian_jvp(raw, finish, primals, tangents):
         dargs = jax.tree.map(lambda t, x: _zero_tangent(x) if zero(t) else t, dargs, args, is_leaf=zero)
         # The chain rule: raw's tangent in the data once, then finish's own
         # in its arguments (scale, extent) at fixed r.
-        dr_args = jax.jvp(lambda a: raw(u, a), (args,), (dargs,))[1]
+        dr_args = jax.jvp(lambda a: raw(u, a)[0], (args,), (dargs,))[1]
         out = out + slope * dr_args + jax.jvp(lambda a: finish(r, a), (args,), (dargs,))[1]
         dr = dr + dr_args
-    return (f.astype(u.dtype), (J, r)), (out.astype(u.dtype), (jnp.zeros_like(J), dr))
+    aux_tangent = (jnp.zeros_like(J), dr, _zero_tangent(modelled))
+    return (f.astype(u.dtype), (J, r, modelled)), (out.astype(u.dtype), aux_tangent)
 
 
 _dense_jacobian.defjvp(_dense_jacobian_jvp, symbolic_zeros=True)
@@ -405,9 +425,10 @@ def _zero_tangent(x):
 def _solve(theta0, axis0, data, valid, mask, delta, extent, evaluate=False, *, kind, elliptical, loss, solver,
            backend, max_steps, settle_accepted=False):
     """One robust least-squares solve; returns ``(theta, status, steps,
-    at_solution)``, the last ``(J, r)``: the raw residuals of every valid
-    measurement at ``theta`` and their Jacobian in ``theta`` (``None`` from
-    the jaxopt backend). With ``evaluate`` (optimistix only) it ends after
+    at_solution)``, the last ``(J, r, modelled)``: the raw residuals of
+    every valid measurement at ``theta``, their Jacobian in ``theta`` and
+    which measurements the model predicts (``None`` from the jaxopt
+    backend). With ``evaluate`` (optimistix only) it ends after
     the first evaluation: ``theta`` is then ``theta0`` and ``at_solution``
     the residuals and Jacobian there.
 
@@ -449,9 +470,9 @@ def _solve(theta0, axis0, data, valid, mask, delta, extent, evaluate=False, *, k
     # last accepted step's evaluation), from the solver's final state:
     # ``sol.aux`` is what the last step returned, which after an accepted
     # step is still the evaluation at the point before it.
-    J, r = sol.state.aux
+    J, r, modelled = sol.state.aux
     J = (J / S).astype(r.dtype)
-    return (theta0 + S * sol.value).astype(dtype), sol.result._value, sol.stats["num_steps"], (J, r)
+    return (theta0 + S * sol.value).astype(dtype), sol.result._value, sol.stats["num_steps"], (J, r, modelled)
 
 
 def _canonical_sign(torus: Torus, toward) -> Torus:
@@ -466,14 +487,16 @@ def _canonical_sign(torus: Torus, toward) -> Torus:
 
 
 def _report_jacobian_of(resid, elliptical, torus, data, valid):
-    """The raw residuals at ``torus`` and their Jacobian in the reporting
-    vector (:func:`torusfit._fit._params.report_vector`), by ``jacfwd``."""
+    """``(J, r, modelled)``: the raw residuals at ``torus``, their Jacobian
+    in the reporting vector (:func:`torusfit._fit._params.report_vector`),
+    by ``jacfwd``, and which measurements the model predicts."""
 
     def report_resid(q):
-        r = resid(_params.from_report(q, torus.axis, elliptical), *data, valid)
-        return r, r
+        r, modelled = resid(_params.from_report(q, torus.axis, elliptical), *data, valid)
+        return r, (r, modelled)
 
-    return jax.jacfwd(report_resid, has_aux=True)(_params.report_vector(torus, elliptical))
+    J, (r, modelled) = jax.jacfwd(report_resid, has_aux=True)(_params.report_vector(torus, elliptical))
+    return J, r, modelled
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
@@ -491,7 +514,10 @@ def _report_jacobian(resid, elliptical, torus, data, valid, J, r):
 def _report_jacobian_jvp(resid, elliptical, primals, tangents):
     torus, data, valid, J, r = primals
     d_torus, d_data = tangents[:2]
-    exact = functools.partial(_report_jacobian_of, resid, elliptical, valid=valid)
+
+    def exact(t, x):
+        return _report_jacobian_of(resid, elliptical, t, x, valid)[:2]
+
     _, (dJ, dr) = jax.jvp(exact, (torus, data), (d_torus, d_data))
     return (J, r), (dJ, dr)
 
@@ -509,7 +535,7 @@ def _held_residuals(resid, r, torus, data, valid):
 @_held_residuals.defjvp
 def _held_residuals_jvp(resid, primals, tangents):
     r, torus, data, valid = primals
-    _, dr = jax.jvp(lambda t, d: resid(t, *d, valid), (torus, data), tuple(tangents[1:3]))
+    _, dr = jax.jvp(lambda t, d: resid(t, *d, valid)[0], (torus, data), tuple(tangents[1:3]))
     return r, dr
 
 
@@ -636,7 +662,7 @@ def fit_core(
     def one_pass(i, carry, data=data, valid=valid, settle_accepted=False, evaluation=None, fresh=not held):
         current, _, steps = carry[:3]
         if fresh:
-            r = resid(current, *data, valid)
+            r = resid(current, *data, valid)[0]
         else:
             r = _held_residuals(resid, jax.lax.stop_gradient(carry[3][1]), current, data, valid)
         if loss == "linear":
@@ -682,13 +708,15 @@ def fit_core(
 
     def initial(torus, n):
         # The carry of a loop of passes: with held residuals, room for the
-        # residuals and Jacobian at the solution (and the axis they are about).
+        # residuals, Jacobian and modelled mask at the solution (and the axis
+        # they are about).
         carry = (torus, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
         if not held:
             return carry
         p = _params.n_params(elliptical)
         rdtype = jax.tree.leaves(data)[-1].dtype
-        return (*carry, (jnp.zeros((n, p), rdtype), jnp.zeros((n,), rdtype)), torus.axis)
+        at_solution = (jnp.zeros((n, p), rdtype), jnp.zeros((n,), rdtype), jnp.zeros((n,), bool))
+        return (*carry, at_solution, torus.axis)
 
     def passes(first, stop, carry, **kwargs):
         # Passes first .. stop - 1 in one loop, with held residuals after an
@@ -725,21 +753,30 @@ def fit_core(
     # 4. Inliers, noise scale, covariance in the reporting basis: the
     # residuals and their exact Jacobian from the last solve's evaluation at
     # the solution (each row depends on its own measurement only, so the
-    # non-inliers' rows are zeroed afterwards).
+    # other rows are zeroed afterwards).
     rep0 = _params.report_vector(torus, elliptical)
 
     if backend == "jaxopt":
-        J, r = _report_jacobian_of(resid, elliptical, torus, data, valid)
+        J, r, modelled = _report_jacobian_of(resid, elliptical, torus, data, valid)
     else:
-        (J_theta, r), axis0 = last[3:]
+        (J_theta, r, modelled), axis0 = last[3:]
         J = J_theta @ _theta_of_report_jacobian(torus, solved.axis, axis0, elliptical)
         J, r = _report_jacobian(resid, elliptical, torus, data, valid, J, r)
     inliers = valid & (jnp.abs(r) <= REJECT * robust_sigma(torus, r, valid))
     if loss == "linear":
         inliers = valid
-    J = jnp.where(inliers[:, None], J, 0)
+    # The covariance's rows: the inliers the model predicts. A ray the
+    # fitted model misses has the continuation's residual, a device that
+    # keeps early iterates' data, not a measurement model: near tangency
+    # its slope grows without bound, and one such row (residual near zero,
+    # 10-15 times the others' norm) made elbow segments' standard errors
+    # 2-7 times too small (docs/fitting.md, "The covariance's rows").
+    rows = inliers & modelled
+    J = jnp.where(rows[:, None], J, 0)
     n_in = jnp.sum(inliers)
     p = _params.n_params(elliptical)
+    # (The noise scale is that of all the inliers, the continued ones too:
+    # it also measures how well the model explains the data.)
     var = jnp.sum(jnp.where(inliers, r * r, 0)) / jnp.maximum(n_in - p, 1)
     # (J^T J)^-1 from the singular values of J itself, with unit columns
     # (centre in metres, angles in radians): forming J^T J would square the
