@@ -988,8 +988,8 @@ KINECT_160x120 = pytest.mark.xdist_group("float32-kinect-160x120")
 def test_the_covariance_rests_on_the_rays_the_model_crosses():
     # Elbow segment 172006 of the benchmark's fresh seeds (412 returns): its
     # automatic fit leaves four inlier rays just missing the model, one of
-    # them grazing it with a residual near zero and a continuation row 15
-    # times longer than the others'. The covariance must be the measurement
+    # them grazing it with a residual near zero and a continuation row 9
+    # times longer than the next. The covariance must be the measurement
     # model's: the exact float64 Jacobian of the depth (the first crossing,
     # through the intersector) over the inliers whose rays the fitted model
     # crosses. With the grazing miss's row in it, axis_e2's standard error

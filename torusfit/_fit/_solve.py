@@ -769,8 +769,8 @@ def fit_core(
     # fitted model misses has the continuation's residual, a device that
     # keeps early iterates' data, not a measurement model: near tangency
     # its slope grows without bound, and one such row (residual near zero,
-    # 10-15 times the others' norm) made elbow segments' standard errors
-    # 2-7 times too small (docs/fitting.md, "The covariance's rows").
+    # 7-9 times the next longest) made elbow segments' standard errors 2-7
+    # times too small (docs/fitting.md, "The covariance's rows").
     rows = inliers & modelled
     J = jnp.where(rows[:, None], J, 0)
     n_in = jnp.sum(inliers)
