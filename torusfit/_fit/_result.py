@@ -54,7 +54,9 @@ class FitResult(eqx.Module):
           at the fitted axis; then ``R, r1`` (and ``r2`` for the elliptical
           model). The noise variance is the inliers' ``sum r^2 / (n - p)``
           (``scale`` is its square root), the Jacobian the exact depth (or
-          distance) Jacobian over the inliers at the solution.
+          distance) Jacobian at the solution over the inliers whose rays the
+          fitted torus crosses (a ray it misses predicts no depth; every
+          point of a point cloud has a distance).
 
     Fields:
         torus: the fitted :class:`Torus`.
