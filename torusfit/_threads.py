@@ -15,6 +15,7 @@ import contextlib
 import functools
 import os
 import threading
+import types
 from collections.abc import Callable, Sequence
 
 import jax
@@ -69,8 +70,9 @@ def map_in_threads(fn: Callable, items: Sequence) -> list:
     return [f.result() for f in futures]
 
 
-# Main-thread callers inside one_blas_thread, and the limiter that undoes it.
-_BLAS_HELD: list = [0, None]
+# How many main-thread callers are inside one_blas_thread, and the limiter
+# that undoes the limit when the last one leaves.
+_BLAS_HELD = types.SimpleNamespace(depth=0, limiter=None)
 
 
 @functools.cache
@@ -96,16 +98,16 @@ def one_blas_thread():
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    if _BLAS_HELD[0] == 0:
-        _BLAS_HELD[1] = _blas().limit(limits=1, user_api="blas")
-    _BLAS_HELD[0] += 1
+    if _BLAS_HELD.depth == 0:
+        _BLAS_HELD.limiter = _blas().limit(limits=1, user_api="blas")
+    _BLAS_HELD.depth += 1
     try:
         yield
     finally:
-        _BLAS_HELD[0] -= 1
-        if _BLAS_HELD[0] == 0:
-            _BLAS_HELD[1].restore_original_limits()
-            _BLAS_HELD[1] = None
+        _BLAS_HELD.depth -= 1
+        if _BLAS_HELD.depth == 0:
+            _BLAS_HELD.limiter.restore_original_limits()
+            _BLAS_HELD.limiter = None
 
 
 def blas_in_caller(fn: Callable) -> Callable:
