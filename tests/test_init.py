@@ -23,6 +23,9 @@ import torusfit._fit._api
 from torusfit._fit._init import initial_guess
 from torusfit._fit._normals import normals_at_pixels, normals_from_depth, normals_from_points
 
+# The size of the automatic start's sample of an image's pixels (start_sample).
+N_SAMPLE = torusfit._fit._api.N_NORMALS
+
 # One worker runs the module (pyproject's --dist loadgroup), so each start
 # program below compiles once: the scenarios share their shapes.
 pytestmark = pytest.mark.xdist_group("init")
@@ -334,8 +337,10 @@ def test_start_from_a_point_cloud():
     o, d, t, truth = make_scan(rng, "partial", outliers=0.1)
     P = (o + t[..., None] * d).reshape(-1, 3)
     P = P[np.isfinite(P).all(1)]
-    # 2,000 of the cloud's ~2,100 points: the point sets' size below (one compiled start)
-    P = P[np.sort(rng.choice(len(P), 2000, replace=False))]
+    # 2,048 of the cloud's ~2,100 points: the size of an image's start sample
+    # (test_rigid_motion_and_scale_equivariance's, also float64) and of the
+    # point sets below, so that all share one compiled start
+    P = P[np.sort(rng.choice(len(P), N_SAMPLE, replace=False))]
     N, V = normals_from_points(P)
     torus, info = initial_guess(P, N, V, key=jax.random.key(3))
     assert torus.center.dtype == jnp.float64
@@ -437,21 +442,20 @@ def test_degenerate_scans_are_flagged(name):
 
 def test_degenerate_point_sets_are_flagged():
     rng = np.random.default_rng(3)
-    sphere = rng.normal(size=(2000, 3))
+    sphere = rng.normal(size=(N_SAMPLE, 3))
     sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
-    phi, z = rng.uniform(0, 2 * np.pi, 2000), rng.uniform(-1, 1, 2000)
+    phi, z = rng.uniform(0, 2 * np.pi, N_SAMPLE), rng.uniform(-1, 1, N_SAMPLE)
     cyl_n = np.c_[np.cos(phi), np.sin(phi), 0 * z]
-    plane = np.c_[rng.uniform(-1, 1, (2000, 2)), np.zeros(2000)]
-    for P, N in [(sphere, sphere), (0.3 * cyl_n + np.c_[0 * z, 0 * z, z], cyl_n), (plane, np.tile([0, 0, 1.0], (2000, 1)))]:
+    plane = np.c_[rng.uniform(-1, 1, (N_SAMPLE, 2)), np.zeros(N_SAMPLE)]
+    for P, N in [(sphere, sphere), (0.3 * cyl_n + np.c_[0 * z, 0 * z, z], cyl_n), (plane, np.tile([0, 0, 1.0], (N_SAMPLE, 1)))]:
         torus, info = initial_guess(P, N)
         assert bool(info.degenerate) and float(info.score) >= 2
         assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(torus))
-    # (as many points as above and in test_start_from_a_point_cloud: one
-    # compiled start) None finite, or four valid (fit() itself refuses so
-    # few returns before any start).
-    torus, info = initial_guess(np.full((2000, 3), np.nan), np.full((2000, 3), np.nan))
+    # (N_SAMPLE points, as above: one compiled start) None finite, or four
+    # valid (fit() itself refuses so few returns before any start).
+    torus, info = initial_guess(np.full((N_SAMPLE, 3), np.nan), np.full((N_SAMPLE, 3), np.nan))
     assert bool(info.degenerate) and np.isfinite(float(torus.R))
-    torus, info = initial_guess(sphere, sphere, np.arange(2000) < 4)
+    torus, info = initial_guess(sphere, sphere, np.arange(N_SAMPLE) < 4)
     assert bool(info.degenerate) and float(info.score) >= 2
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(torus))
 
